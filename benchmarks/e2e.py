@@ -24,8 +24,8 @@ import torch
 from gsplatloc.evaluation.evaluate import evaluate, write_json
 from gsplatloc.localize import VARIANTS, Localizer
 from gsplatloc.mapping import build_map, cpu_or_gpu_defaults
-from gsplatloc.scenes import load_scene
-from gsplatloc.scenes.synthetic import make_scene
+from gsplatloc.data import load_scene
+from gsplatloc.synthetic import make_scene
 
 
 def main(argv=None) -> int:

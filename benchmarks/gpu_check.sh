@@ -92,8 +92,8 @@ for m in ("torch", "numpy", "cv2", "skimage", "scipy", "kornia", "kornia_rs", "s
         bad += 1
         print(f"  {m:10s} FAILED {type(e).__name__}: {e}")
 try:  # the generated room's textures ship inside scikit-image's wheel
-    from gsplatloc.scenes.synthetic import TEXTURES, _skimage_data_dir
-    d = _skimage_data_dir()
+    from gsplatloc.synthetic.textures import TEXTURES, skimage_data_dir
+    d = skimage_data_dir()
     missing = [f for f, _, _ in TEXTURES.values() if not (d / f).is_file()]
     print("  scikit-image textures:", f"MISSING {missing}" if missing else "all present")
     bad += bool(missing)

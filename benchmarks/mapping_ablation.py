@@ -17,8 +17,8 @@ import torch
 from gsplatloc.evaluation.evaluate import evaluate
 from gsplatloc.localize import Localizer
 from gsplatloc.mapping import TrainConfig, build_map
-from gsplatloc.scenes import load_scene
-from gsplatloc.scenes.synthetic import make_scene
+from gsplatloc.data import load_scene
+from gsplatloc.synthetic import make_scene
 
 
 def main() -> None:

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/sfm_bench.py [--data ../shared/data] [--out /tmp/gsplatloc_sfm_bench]
                                              [--scenes ngp_fox strecha_entry-P10] [--max-features 8192]
 
-For each scene it runs :func:`gsplatloc.scenes.sfm.run_sfm` on ``SCENE/images`` only
+For each scene it runs :func:`gsplatloc.sfm.pipeline.run_sfm` on ``SCENE/images`` only
 (the photos; the provided model is not used), with the provided ``test.txt`` as the
 query list so that the SfM scene has the same mapping / query split as the reference
 one, and writes the canonical SfM scene to ``OUT/<scene>`` (kept, so that maps can be
@@ -13,7 +13,7 @@ Fields: ``registered`` / ``images``, ``unregistered``, ``points`` (mapping-only 
 of the scene) and ``points_sfm`` (SfM model), ``reprojection_error_px`` (SfM model),
 ``sfm_time_s`` and per-stage times, ``matcher``, and the accuracy of the SfM poses of
 all registered images against the provided model after a 7-DoF similarity alignment
-(:func:`~gsplatloc.scenes.sfm.aligned_pose_errors`: gauge rotation from the cameras'
+(:func:`~gsplatloc.sfm.pipeline.aligned_pose_errors`: gauge rotation from the cameras'
 orientations, scale and translation from their centres): ``median_center_error`` in the
 reference's units, ``median_center_error_pct`` of the scene size (largest distance
 between reference camera centres), ``median_rotation_deg``, and the maxima; also
@@ -34,8 +34,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gsplatloc.scenes import load_scene  # noqa: E402
-from gsplatloc.scenes.sfm import aligned_pose_errors, run_sfm  # noqa: E402
+from gsplatloc.data import load_scene  # noqa: E402
+from gsplatloc.sfm.pipeline import aligned_pose_errors, run_sfm  # noqa: E402
 
 SCENES = ("ngp_fox", "strecha_entry-P10")
 

@@ -13,8 +13,8 @@ TRAIN = dict(iterations=400, max_side=256, feature_max_side=256, device="cpu", c
 
 @pytest.fixture(scope="session")
 def room_scene(tmp_path_factory):
-    from gsplatloc.scenes import load_scene
-    from gsplatloc.scenes.synthetic import make_scene
+    from gsplatloc.data import load_scene
+    from gsplatloc.synthetic import make_scene
 
     out = make_scene(tmp_path_factory.mktemp("room") / "scene", seed=3, **ROOM)
     return load_scene(out)

@@ -3,7 +3,7 @@ import json
 
 from PIL import Image
 
-from gsplatloc.demo import run_demo
+from gsplatloc.cli.demo import run_demo
 
 VARIANT_KEYS = {"num_queries", "num_localized", "median_translation_cm", "median_rotation_deg", "recall",
                 "timing_s", "per_query"}

@@ -1,7 +1,6 @@
 """Localization on the generated room: Coarse recovers known poses, Base and Fine refine
 them, bad queries are reported as not localized, a prior is refined back to the truth."""
 import json
-import math
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from gsplatloc.evaluation.metrics import pose_error
 from gsplatloc.geometry import camera_center, rotation_from_axis_angle
 from gsplatloc.localize import PnPConfig, solve_pnp
 from gsplatloc.localize.warp import WarpConfig, refine
-from gsplatloc.scenes.base import Camera
+from gsplatloc.data.scene import Camera
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +119,7 @@ def test_pnp_recovers_exact_pose():
 @pytest.mark.parametrize("solver", ["gn", "adam"])
 def test_warp_refinement_on_exact_renders(solver):
     """Ray-cast reference at a perturbed pose, query at the truth: the warp recovers it."""
-    from gsplatloc.scenes.synthetic import make_room, render_view, trajectory
+    from gsplatloc.synthetic import make_room, render_view, trajectory
 
     room = make_room(0)
     cam = Camera(320, 240, 262.5, 262.5, 160.0, 120.0)
@@ -149,7 +148,7 @@ def test_warp_reprojection_term():
     """Fine's 2D-3D matches as an extra term: exact matches keep the warp at the truth with
     the photometric loss unchanged; matches consistent with a pose 5 cm off pull the warp
     there and raise the photometric loss far past the localizer's tolerance (its gate)."""
-    from gsplatloc.scenes.synthetic import make_room, render_view, trajectory
+    from gsplatloc.synthetic import make_room, render_view, trajectory
 
     room = make_room(0)
     cam = Camera(320, 240, 262.5, 262.5, 160.0, 120.0)

@@ -64,8 +64,8 @@ def test_feature_init_sampled_is_closer_than_zero(room_scene):
 
 @pytest.fixture()
 def tiny_scene(tmp_path):
-    from gsplatloc.scenes import load_scene
-    from gsplatloc.scenes.synthetic import make_scene
+    from gsplatloc.data import load_scene
+    from gsplatloc.synthetic import make_scene
 
     return load_scene(make_scene(tmp_path / "tiny", seed=1, width=128, height=96, num_mapping=6, num_query=2))
 

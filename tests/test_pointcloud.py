@@ -7,7 +7,7 @@ import pytest
 from plyfile import PlyData, PlyElement
 
 from gsplatloc.errors import SceneError
-from gsplatloc.scenes.pointcloud import (
+from gsplatloc.data.pointcloud import (
     DEFAULT_GREY, lzf_decompress, read_point_cloud, write_pcd_points, write_ply_points,
 )
 from helpers import one_line_error

@@ -19,8 +19,8 @@ import pytest
 
 from gsplatloc.errors import SceneError
 from gsplatloc.geometry import look_at, project, quat_to_rotmat, rotmat_to_quat
-from gsplatloc.scenes import detect_format, load_scene
-from gsplatloc.scenes.depth import backproject_depth, voxel_downsample
+from gsplatloc.data import detect_format, load_scene
+from gsplatloc.data.depth import backproject_depth, voxel_downsample
 from helpers import one_line_error
 
 RNG = np.random.default_rng(1234)
@@ -245,7 +245,7 @@ def test_colmap_keep_mode_keeps_focal(tmp_path):
     assert (f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy) == (120.0, 118.0, 40.7, 30.2)
     crop = load_scene(tmp_path / "s").frames[0]
     white = np.full((60, 80, 3), 255, np.uint8)
-    from gsplatloc.scenes.base import undistort
+    from gsplatloc.data.scene import undistort
 
     assert undistort(white, crop.distortion, crop.native, cv2.INTER_LINEAR).min() > 250  # no black border
 
@@ -321,7 +321,7 @@ def test_voxel_downsample_means():
 
 
 def write_7scenes(root: Path, seqs=(1, 2), nframes=2, train=(1,), test=(2,), ext="png", depth=True):
-    from gsplatloc.scenes.sevenscenes import DEPTH_FOCAL
+    from gsplatloc.data.readers.sevenscenes import DEPTH_FOCAL
 
     Kd = np.array([[DEPTH_FOCAL, 0, 320.0], [0, DEPTH_FOCAL, 240.0], [0, 0, 1]])
     truth = {}
@@ -481,7 +481,7 @@ def test_cambridge_nvm_scale(tmp_path):
     # the dataset's own 1920x1080 NVM with images resized to 960x540: inferred
     w, h = 960, 540
     imgs = {n: np.zeros((h, w, 3), np.uint8) for n in [f"seq1/frame{i + 1:05d}.png" for i in range(2)]
-            + [f"seq2/frame00001.png"]}
+            + ["seq2/frame00001.png"]}
     R0, t0 = cameras_around(3, jitter=0.05)[0]
     pts = grid_points(R0, t0, w, h, f=600.0)
     truth, _ = write_cambridge(tmp_path / "b", w=w, h=h, focal=600.0, nvm_scale=2.0, ntrain=2, ntest=1, images=imgs, pts=pts)
@@ -578,7 +578,7 @@ def write_tum(root: Path, n=9, gt_rate=100.0, depth_lag=0.01, skip_gt_after=None
     t0 = 1000.0
     stamps = [t0 + 0.1337 * i + 0.0031 for i in range(n)]
     rgb, dep, truth = ["# color images", "# timestamp filename"], ["# depth maps"], {}
-    from gsplatloc.scenes.tum import CAMERAS
+    from gsplatloc.data.readers.tum import CAMERAS
 
     (fx, fy, cx, cy), _ = CAMERAS[fr]
     K = np.array([[fx, 0, cx + 0.5], [0, fy, cy + 0.5], [0, 0, 1]])
@@ -655,7 +655,7 @@ def test_tum_association_rules(tmp_path):
 
 
 def test_tum_fr1_distortion_and_override(tmp_path):
-    from gsplatloc.scenes.tum import CAMERAS
+    from gsplatloc.data.readers.tum import CAMERAS
 
     (fx, fy, cx, cy), d = CAMERAS["fr1"]
     cam = pycolmap.Camera.create_from_model_name(1, "FULL_OPENCV", 100.0, 640, 480)

@@ -19,13 +19,14 @@ import pytest
 from gsplatloc import cli
 from gsplatloc.errors import SceneError
 from gsplatloc.geometry import look_at
-from gsplatloc.scenes import detect_format, load_scene
-from gsplatloc.scenes.base import Camera
-from gsplatloc.scenes.sfm import (
+from gsplatloc.data import detect_format, load_scene
+from gsplatloc.data.scene import Camera
+from gsplatloc.sfm.pipeline import (
     aligned_pose_errors, choose_matcher, is_numbered_sequence, run_sfm, sequential_pairs, similarity_align,
 )
-from gsplatloc.scenes.synthetic import TEXTURES, _skimage_data_dir, make_room, render_view
-from gsplatloc.scenes.video import extract_frames, sharpness
+from gsplatloc.synthetic import TEXTURES, make_room, render_view
+from gsplatloc.synthetic.textures import skimage_data_dir
+from gsplatloc.sfm.video import extract_frames, sharpness
 from helpers import one_line_error
 
 FEATURES = 2048
@@ -52,7 +53,7 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
 
 
 def skimage_photo(key: str, w: int = 320, h: int = 240) -> np.ndarray:
-    img = cv2.imread(str(_skimage_data_dir() / TEXTURES[key][0]), cv2.IMREAD_COLOR)
+    img = cv2.imread(str(skimage_data_dir() / TEXTURES[key][0]), cv2.IMREAD_COLOR)
     return cv2.cvtColor(cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
 
 

@@ -1,4 +1,4 @@
-"""The generated room (gsplatloc.scenes.synthetic): format, exactness, conventions."""
+"""The generated room (gsplatloc.synthetic): format, exactness, conventions."""
 from __future__ import annotations
 
 import json
@@ -10,8 +10,8 @@ import pytest
 
 from gsplatloc.errors import SceneError
 from gsplatloc.geometry import look_at, project, rotation_angle_deg
-from gsplatloc.scenes.base import Camera
-from gsplatloc.scenes.synthetic import (
+from gsplatloc.data.scene import Camera
+from gsplatloc.synthetic import (
     SyntheticConfig, generate, layout, make_room, make_scene, render_view, room_of_scene, trajectory,
 )
 
@@ -89,8 +89,8 @@ def test_written_scene_matches_memory(tiny_scene: Path):
 
 
 def test_loads_through_scene_reader(tiny_scene: Path):
-    colmap = pytest.importorskip("gsplatloc.scenes.colmap")  # noqa: F841 (a sibling module)
-    from gsplatloc.scenes import load_scene
+    colmap = pytest.importorskip("gsplatloc.data.readers.colmap")  # noqa: F841 (a sibling module)
+    from gsplatloc.data import load_scene
 
     scene = load_scene(tiny_scene)
     assert len(scene.mapping) == 12 and len(scene.queries) == 4

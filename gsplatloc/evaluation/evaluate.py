@@ -8,9 +8,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import time
 from pathlib import Path
-from typing import Iterable, Optional, Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 from tqdm.auto import tqdm

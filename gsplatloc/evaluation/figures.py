@@ -2,9 +2,8 @@
 work, accuracy vs. refinement iteration, and a top-down view of map and cameras."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 

@@ -11,7 +11,6 @@ A ``prior`` pose skips the coarse stage (tracking, or refining another method's 
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path

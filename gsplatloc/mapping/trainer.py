@@ -27,7 +27,7 @@ import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 
 from ..errors import GsplatlocError, MapError
 from ..features import DESCRIPTOR_DIM, get_extractor, image_to_tensor, sample_dense
-from ..scenes.base import Frame, Scene
+from ..data.scene import Frame, Scene
 from .gaussians import GaussianMap
 from .strategy import DensifyConfig, DensifyStrategy
 

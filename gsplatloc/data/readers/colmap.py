@@ -12,7 +12,7 @@ Cameras: PINHOLE and SIMPLE_PINHOLE are used as they are. Every other model Open
 represent (SIMPLE_RADIAL, RADIAL, OPENCV, FULL_OPENCV, OPENCV_FISHEYE,
 SIMPLE_RADIAL_FISHEYE, RADIAL_FISHEYE) is undistorted at load: ``Frame.distortion`` keeps
 the source calibration and ``Frame.native`` is a PINHOLE camera of the same size chosen by
-:func:`~gsplatloc.scenes.base.undistorted_camera`: by default (``undistort="crop"``) the
+:func:`~gsplatloc.data.scene.undistorted_camera`: by default (``undistort="crop"``) the
 widest view with no black border (OpenCV's optimal new camera matrix, alpha 0; for barrel
 distortion a shorter focal than the source, for pincushion a longer one), so that mapping
 never sees invalid pixels; ``undistort="keep"`` keeps the source focal lengths and
@@ -21,7 +21,7 @@ pixel centre at (0.5, 0.5)) holds throughout; the shift to OpenCV's is inside
 ``undistort``.
 
 Points: points3D (xyz, rgb) are the initial cloud. With no points3D but ``depths/``, the
-mapping frames' depth is back-projected (:func:`~gsplatloc.scenes.depth.backproject_depth`).
+mapping frames' depth is back-projected (:func:`~gsplatloc.data.depth.backproject_depth`).
 """
 from __future__ import annotations
 
@@ -32,10 +32,10 @@ from typing import Optional
 
 import numpy as np
 
-from ..errors import SceneError
-from ..geometry import is_rotation, orthonormalize
-from .base import Camera, Distortion, Frame, Scene, undistorted_camera
-from .depth import backproject_depth
+from ...errors import SceneError
+from ...geometry import is_rotation, orthonormalize
+from ..scene import Camera, Distortion, Frame, Scene, undistorted_camera
+from ..depth import backproject_depth
 
 log = logging.getLogger(__name__)
 

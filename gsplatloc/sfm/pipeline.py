@@ -1,10 +1,10 @@
 """Structure from motion with pycolmap: a canonical scene from plain photos or a video.
 
 ``gsplatloc sfm PHOTOS_DIR|VIDEO --out SCENE`` and the ``images`` scene format (a folder
-holding only photos, see :mod:`gsplatloc.scenes.images`) both call :func:`run_sfm`:
+holding only photos, see :mod:`gsplatloc.data.readers.photos`) both call :func:`run_sfm`:
 
 1. **Images.** Every image file directly in the folder (sorted names). A video is first
-   cut into sharp frames (:func:`gsplatloc.scenes.video.extract_frames`). Unreadable
+   cut into sharp frames (:func:`gsplatloc.sfm.video.extract_frames`). Unreadable
    files are listed and left out; ``max_side`` resizes the images (into the work
    folder) before anything else, and the scene keeps that size. Images are grouped
    into cameras by (width, height, EXIF make / model / focal length): one shared
@@ -35,13 +35,13 @@ holding only photos, see :mod:`gsplatloc.scenes.images`) both call :func:`run_sf
    positions are not refined with query observations either (the query poses did take
    part in the SfM bundle adjustment, as in any SfM-derived ground truth).
 6. **Undistortion** (our own path, not ``pycolmap.undistort_images``): the SfM camera
-   (SIMPLE_RADIAL) becomes a :class:`~gsplatloc.scenes.base.Distortion` and a PINHOLE
+   (SIMPLE_RADIAL) becomes a :class:`~gsplatloc.data.scene.Distortion` and a PINHOLE
    camera of the same size with the widest view that has no black border
-   (:func:`~gsplatloc.scenes.base.undistorted_camera`, ``crop``), exactly what the colmap
+   (:func:`~gsplatloc.data.scene.undistorted_camera`, ``crop``), exactly what the colmap
    reader does at load for a distorted model; the writer then stores undistorted
    images. Poses and points are unchanged by this (same centre and axes). One code path
    for every distorted input, and the image size stays what the user gave.
-7. **Output**: :func:`~gsplatloc.scenes.writer.write_canonical_scene` (DESIGN.md
+7. **Output**: :func:`~gsplatloc.data.writer.write_canonical_scene` (DESIGN.md
    section 3) with the SfM report in ``scene.json["sfm"]``. Units are arbitrary (SfM
    scale): ``"units": "sfm"``.
 
@@ -72,8 +72,8 @@ import numpy as np
 
 from ..errors import SceneError
 from ..geometry import orthonormalize
-from .base import Frame
-from .writer import write_canonical_scene
+from ..data.scene import Frame
+from ..data.writer import write_canonical_scene
 
 SFM_VERSION = 1
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
@@ -396,7 +396,7 @@ def run_sfm(
     """Structure from motion on a folder of images (or a video file) -> canonical scene.
 
     images_dir: a folder of images, or a video file (frames extracted at ``fps``, blurry
-        slots skipped, see :mod:`gsplatloc.scenes.video`).
+        slots skipped, see :mod:`gsplatloc.sfm.video`).
     out: the canonical scene folder to write (must not exist unless ``overwrite``).
     query_every: every K-th registered image (sorted names) is a query; ``queries``
         names them instead (names not registered are reported and ignored).
@@ -559,7 +559,7 @@ def run_sfm(
 
         # ---- 6./7. frames (undistorted at write) and the canonical scene
         t = time.time()
-        from .colmap import camera_to_pinhole
+        from ..data.readers.colmap import camera_to_pinhole
 
         cams = {}
         cam_report = []

@@ -4,7 +4,7 @@
     PHOTOS/test.txt             optional: query image names, one per line
 
 ``gsplatloc build-map PHOTOS --out MAP [--query-every K]`` reads such a folder: the
-first read runs :func:`gsplatloc.scenes.sfm.run_sfm` into a cache folder *next to* the
+first read runs :func:`gsplatloc.sfm.pipeline.run_sfm` into a cache folder *next to* the
 photos (never inside them), ``PHOTOS/../.<PHOTOS name>.gsplatloc-sfm/``:
 
     scene/   the canonical scene (DESIGN.md section 3), read with the colmap reader
@@ -32,9 +32,9 @@ import os
 from pathlib import Path
 from typing import Optional
 
-from ..errors import SceneError
-from .base import Scene
-from .sfm import IMAGE_EXTENSIONS, file_stamp, list_images, run_sfm
+from ...errors import SceneError
+from ..scene import Scene
+from ...sfm.pipeline import IMAGE_EXTENSIONS, file_stamp, list_images, run_sfm
 
 log = logging.getLogger(__name__)
 

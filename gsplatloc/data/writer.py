@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import SceneError
 from ..geometry import rotmat_to_quat
-from .base import Camera, Frame, Scene
+from .scene import Camera, Frame, Scene
 
 
 def write_canonical_scene(

@@ -5,11 +5,11 @@ import argparse
 import time
 from pathlib import Path
 
-from .errors import GsplatlocError
+from ..errors import GsplatlocError
 
 
 def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
-    from .mapping.trainer import TrainConfig, cpu_or_gpu_defaults
+    from ..mapping.trainer import cpu_or_gpu_defaults
 
     cfg = cpu_or_gpu_defaults(args.device)
     overrides = {}
@@ -29,24 +29,24 @@ def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
 
 
 def cmd_make_scene(args: argparse.Namespace) -> int:
-    from .scenes.synthetic import make_scene
+    from ..synthetic import make_scene
 
     t = time.time()
     out = make_scene(args.out, seed=args.seed, overwrite=args.overwrite)
-    from .scenes import load_scene
+    from ..data import load_scene
 
     print(f"wrote {load_scene(out).summary()} to {out} in {time.time() - t:.1f} s")
     return 0
 
 
 def cmd_build_map(args: argparse.Namespace) -> int:
-    from .mapping import build_map
-    from .scenes import load_scene
+    from ..mapping import build_map
+    from ..data import load_scene
 
     options = {"query_every": args.query_every, "test_every": args.query_every} if args.query_every else {}
     scene = load_scene(args.scene, format=args.format, **options)
     if args.init_points is not None:
-        from .scenes.pointcloud import read_point_cloud
+        from ..data.pointcloud import read_point_cloud
 
         scene.points, scene.colors = read_point_cloud(args.init_points)
     cfg = _train_config(args)
@@ -63,18 +63,18 @@ def cmd_build_map(args: argparse.Namespace) -> int:
 
 
 def _localizer(map_path: Path, device: str):
-    from .localize import Localizer
-    from .mapping import GaussianMap
-    from .mapping.trainer import resolve_device
+    from ..localize import Localizer
+    from ..mapping import GaussianMap
+    from ..mapping.trainer import resolve_device
 
     dev = resolve_device(device)
     return Localizer(GaussianMap.load(map_path, device=dev), device=dev)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluation.evaluate import evaluate, format_table, write_json
-    from .localize import VARIANTS
-    from .scenes import load_scene
+    from ..evaluation.evaluate import evaluate, format_table, write_json
+    from ..localize import VARIANTS
+    from ..data import load_scene
 
     scene = load_scene(args.scene, format=args.format)
     loc = _localizer(args.map, args.device)
@@ -89,10 +89,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _query_inputs(args: argparse.Namespace):
     """(name, loader, K-or-None) for a scene folder's queries or for image files."""
-    from .errors import SceneError
-    from .scenes import load_scene
-    from .scenes.base import Camera, read_image
-    from .scenes.intrinsics import intrinsics_for_image
+    from ..errors import SceneError
+    from ..data import load_scene
+    from ..data.scene import read_image
+    from ..data.intrinsics import intrinsics_for_image
 
     if len(args.inputs) == 1 and args.inputs[0].is_dir():
         scene = load_scene(args.inputs[0], format=args.format)
@@ -109,10 +109,8 @@ def _query_inputs(args: argparse.Namespace):
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
-    import numpy as np
     from tqdm.auto import tqdm
 
-    from .errors import GsplatlocError
 
     items = _query_inputs(args)
     loc = _localizer(args.map, args.device)
@@ -148,7 +146,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
 
 
 def cmd_sfm(args: argparse.Namespace) -> int:
-    from .scenes.sfm import sfm_command
+    from ..sfm.pipeline import sfm_command
 
     return sfm_command(args)
 

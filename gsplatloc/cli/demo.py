@@ -14,7 +14,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from .errors import GsplatlocError
+from ..errors import GsplatlocError
 
 #: the demo's CPU settings: the whole demo in under 5 minutes on a 2-core machine
 DEMO_CPU = dict(iterations=1000, max_side=320, feature_max_side=640, max_gaussians=60_000)
@@ -30,13 +30,13 @@ def run_demo(out: Path, scene_path: Optional[Path] = None, iterations: Optional[
              max_side: Optional[int] = None, device: str = "auto", seed: int = 0, progress: bool = True,
              scene_options: Optional[dict] = None, adam_curve: bool = True) -> dict:
     """Run the demo; returns the report dict (also written to OUT/REPORT.json)."""
-    from .evaluation import figures
-    from .evaluation.evaluate import evaluate, format_table, write_json
-    from .localize import Localizer, VARIANTS
-    from .localize.warp import WarpConfig, refine
-    from .mapping import build_map, cpu_or_gpu_defaults
-    from .scenes import load_scene
-    from .scenes.synthetic import make_scene
+    from ..evaluation import figures
+    from ..evaluation.evaluate import evaluate, format_table, write_json
+    from ..localize import Localizer, VARIANTS
+    from ..localize.warp import refine
+    from ..mapping import build_map, cpu_or_gpu_defaults
+    from ..data import load_scene
+    from ..synthetic import make_scene
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -126,8 +126,8 @@ def _query_at(loc, frame):
 
 def _warp_figure(loc, frames, results, path: Path) -> Path:
     """The query with the median coarse error, rendered at the coarse pose and during refinement."""
-    from .evaluation import figures
-    from .evaluation.metrics import pose_error
+    from ..evaluation import figures
+    from ..evaluation.metrics import pose_error
 
     cands = [(pose_error(*r.diagnostics["coarse_pose"], f.R, f.t)[0], i) for i, (f, r) in enumerate(zip(frames, results))
              if r.localized and r.diagnostics.get("warp_history")]

@@ -18,7 +18,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..errors import SceneError
-from .base import Frame
+from .scene import Frame
 
 log = logging.getLogger(__name__)
 

@@ -5,8 +5,8 @@ import importlib
 from pathlib import Path
 from typing import Optional
 
-from ..errors import SceneError
-from .base import Scene
+from ...errors import SceneError
+from ..scene import Scene
 
 # format name -> module in this package exposing ``detect(path) -> bool`` and
 # ``read(path, **options) -> Scene``. Detection runs in this order.
@@ -16,7 +16,7 @@ FORMATS: dict[str, str] = {
     "cambridge": "cambridge",
     "tum": "tum",
     "nerf": "nerf",
-    "images": "images",  # a plain folder of photos: SfM (keep last: it claims any image-only folder)
+    "images": "photos",  # a plain folder of photos: SfM (keep last: it claims any image-only folder)
 }
 
 

@@ -43,10 +43,10 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ..errors import SceneError
-from ..geometry import c2w_to_w2c, is_rotation, orthonormalize
-from .base import Camera, Distortion, Frame, Scene
-from .depth import backproject_depth
+from ...errors import SceneError
+from ...geometry import c2w_to_w2c, is_rotation, orthonormalize
+from ..scene import Camera, Distortion, Frame, Scene
+from ..depth import backproject_depth
 
 log = logging.getLogger(__name__)
 

@@ -47,9 +47,9 @@ from typing import Optional
 
 import numpy as np
 
-from ..errors import SceneError
-from ..geometry import is_rotation, opengl_c2w_to_w2c, orthonormalize
-from .base import Camera, Distortion, Frame, Scene, undistorted_camera
+from ...errors import SceneError
+from ...geometry import is_rotation, opengl_c2w_to_w2c, orthonormalize
+from ..scene import Camera, Distortion, Frame, Scene, undistorted_camera
 
 log = logging.getLogger(__name__)
 

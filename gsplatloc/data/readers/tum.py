@@ -41,10 +41,10 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ..errors import SceneError
-from ..geometry import quat_to_rotmat
-from .base import Camera, Distortion, Frame, Scene, undistorted_camera
-from .depth import backproject_depth
+from ...errors import SceneError
+from ...geometry import quat_to_rotmat
+from ..scene import Camera, Distortion, Frame, Scene, undistorted_camera
+from ..depth import backproject_depth
 
 log = logging.getLogger(__name__)
 
