@@ -6,9 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-# a small but realistic setting: 256x192 images, XFeat targets at the same resolution
-ROOM = dict(width=256, height=192, num_mapping=24, num_query=6)
-TRAIN = dict(iterations=400, max_side=256, feature_max_side=256, device="cpu", checkpoint_every=0)
+from helpers import ROOM, TRAIN
 
 
 @pytest.fixture(scope="session")

@@ -11,7 +11,7 @@ from gsplatloc.errors import MapError
 from gsplatloc.mapping import DensifyConfig, DensifyStrategy, GaussianMap, TrainConfig, build_map
 from gsplatloc.mapping.trainer import Trainer, evaluate_views, initial_map, prepare_views, scene_extent
 
-from conftest import TRAIN
+from helpers import TRAIN
 
 
 def test_training_raises_query_psnr_and_feature_similarity(room_scene, room_map):
