@@ -1,6 +1,6 @@
 """Rotations, poses and projection shared by every stage.
 
-Conventions (DESIGN.md section 2): a pose is world-to-camera ``x_cam = R X + t``,
+Conventions (docs/conventions.md): a pose is world-to-camera ``x_cam = R X + t``,
 OpenCV/COLMAP camera axes (x right, y down, z forward); quaternions are (w, x, y, z);
 the camera centre is ``C = -R^T t``; a 3D camera point projects to
 ``(fx X/Z + cx, fy Y/Z + cy)`` with the centre of the top-left pixel at (0.5, 0.5).

@@ -1,4 +1,4 @@
-"""``gsplatloc`` command line: a thin layer over the Python API (DESIGN.md section 5).
+"""``gsplatloc`` command line: a thin layer over the Python API (docs/cli.md).
 
     gsplatloc build-map SCENE --out MAP [--iterations N] [--max-side PX] [--device D] [--seed N]
     gsplatloc localize MAP SCENE|IMAGE... [--variant coarse|base|fine] [--intrinsics fx,fy,cx,cy] --out POSES.txt
@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("map", type=Path)
     p.add_argument("scene", type=Path)
     p.add_argument("--variant", choices=VARIANTS + ("all",), default="all")
-    p.add_argument("--out", type=Path, default=None, help="report JSON (DESIGN.md section 6)")
+    p.add_argument("--out", type=Path, default=None, help="report JSON (docs/report.md)")
     p.add_argument("--device", default="auto")
     _add_scene_options(p)
 

@@ -1,4 +1,4 @@
-"""Write a canonical scene (DESIGN.md section 3): images/, sparse/0 (COLMAP text),
+"""Write a canonical scene (docs/formats.md): images/, sparse/0 (COLMAP text),
 test.txt, optional depths/ (16-bit PNG millimetres) and scene.json.
 
 The folder is assembled under a temporary sibling and renamed into place, so an

@@ -1,6 +1,6 @@
 """Localize a scene's query frames and compare with their ground truth.
 
-``evaluate(localizer, scene, variants)`` returns the report of DESIGN.md section 6;
+``evaluate(localizer, scene, variants)`` returns the report of docs/report.md;
 ``format_table(report)`` prints it the way the paper's tables read.
 """
 from __future__ import annotations
@@ -68,7 +68,7 @@ def variant_report(frames, results: list[LocalizationResult], units_to_cm: float
 
 def evaluate(localizer: Localizer, scene, variants: Iterable[str] = VARIANTS, map_path: str = "",
              progress: bool = True, record: bool = False, return_results: bool = False):
-    """Report dict (DESIGN.md section 6) for ``scene``'s query frames."""
+    """Report dict (docs/report.md) for ``scene``'s query frames."""
     variants = tuple(variants)
     if not scene.queries:
         raise GsplatlocError(f"{scene.root}: the scene has no query frames (test.txt) to evaluate")

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..geometry import camera_center, rotation_angle_deg
 
-# (name, cm, deg) in the order of the report contract (DESIGN.md section 6)
+# (name, cm, deg) in the order of the report contract (docs/report.md)
 RECALL_THRESHOLDS: tuple[tuple[str, float, float], ...] = (
     ("10cm_5deg", 10.0, 5.0),
     ("5cm_5deg", 5.0, 5.0),

@@ -1,5 +1,5 @@
 """The localizer: Coarse (XFeat -> Gaussians -> PnP), Fine (rendered features -> PnP)
-and Base (photometric warp refinement), as in GSplatLoc (DESIGN.md section 1).
+and Base (photometric warp refinement), as in GSplatLoc (docs/architecture.md).
 
     loc = Localizer(GaussianMap.load("MAP"), device="cpu")
     res = loc.localize(image_rgb_uint8, K, variant="base")

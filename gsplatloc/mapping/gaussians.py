@@ -2,7 +2,7 @@
 
 Parameters are stored as in 3DGS (log-scales, opacity logits, SH coefficients), so the
 map file is a standard 3DGS PLY that any viewer opens, plus ``feat_0 .. feat_{D-1}``
-(DESIGN.md section 4). ``MAP/map.json`` records the format version, descriptor, size,
+(docs/formats.md). ``MAP/map.json`` records the format version, descriptor, size,
 units, scene and training figures. Both files are written to temporary names and renamed.
 """
 from __future__ import annotations

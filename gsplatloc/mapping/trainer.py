@@ -1,6 +1,6 @@
 """Feature-3DGS training: Gaussians with colour and XFeat descriptors from posed images.
 
-Loss (DESIGN.md section 1): (1-l) L1(rgb) + l (1 - SSIM(rgb)) + w_f L1(F, F_xfeat), l = 0.2,
+Loss (docs/architecture.md): (1-l) L1(rgb) + l (1 - SSIM(rgb)) + w_f L1(F, F_xfeat), l = 0.2,
 w_f = 1, optionally + w_d L1(depth) where a sensor depth is valid.
 
 Feature targets. XFeat dense maps (64 x H/8 x W/8) are computed once per mapping image at

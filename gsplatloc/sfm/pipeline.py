@@ -41,8 +41,8 @@ holding only photos, see :mod:`gsplatloc.data.readers.photos`) both call :func:`
    reader does at load for a distorted model; the writer then stores undistorted
    images. Poses and points are unchanged by this (same centre and axes). One code path
    for every distorted input, and the image size stays what the user gave.
-7. **Output**: :func:`~gsplatloc.data.writer.write_canonical_scene` (DESIGN.md
-   section 3) with the SfM report in ``scene.json["sfm"]``. Units are arbitrary (SfM
+7. **Output**: :func:`~gsplatloc.data.writer.write_canonical_scene` (docs/formats.md)
+   with the SfM report in ``scene.json["sfm"]``. Units are arbitrary (SfM
    scale): ``"units": "sfm"``.
 
 A folder with fewer than 3 images, images with no verified match, or a largest model

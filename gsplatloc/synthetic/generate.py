@@ -10,7 +10,7 @@ aliased noise. Colour is a function of the surface point only (a Lambertian worl
 one fixed shading factor per face), so photometric alignment between views is exact up
 to anti-aliasing.
 
-Poses follow DESIGN.md section 2 (world-to-camera, OpenCV axes, world z up) and
+Poses follow docs/conventions.md (world-to-camera, OpenCV axes, world z up) and
 pixels the COLMAP convention: pixel (u, v) is the ray ``K^-1 [u+0.5, v+0.5, 1]``.
 Depth is the camera-space Z of the surface hit by the pixel-centre ray.
 

@@ -1,4 +1,4 @@
-"""Canonical COLMAP scene (DESIGN.md section 3).
+"""Canonical COLMAP scene (docs/formats.md).
 
     SCENE/images/<name>        image files, names as in the model
     SCENE/sparse/0/            COLMAP model, text or binary (read with pycolmap);

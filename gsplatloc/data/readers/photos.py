@@ -7,7 +7,7 @@
 first read runs :func:`gsplatloc.sfm.pipeline.run_sfm` into a cache folder *next to* the
 photos (never inside them), ``PHOTOS/../.<PHOTOS name>.gsplatloc-sfm/``:
 
-    scene/   the canonical scene (DESIGN.md section 3), read with the colmap reader
+    scene/   the canonical scene (docs/formats.md), read with the colmap reader
     work/    SfM database and raw model
 
 Later reads reuse ``scene/`` when it was made from the same images (names, sizes,

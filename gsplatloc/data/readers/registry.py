@@ -30,7 +30,7 @@ def detect_format(path: Path) -> str:
     if not path.exists():
         raise SceneError(f"{path}: no such scene folder")
     if not path.is_dir():
-        raise SceneError(f"{path}: not a folder (a scene is a folder; see DESIGN.md section 3)")
+        raise SceneError(f"{path}: not a folder (a scene is a folder; see docs/formats.md)")
     for fmt in FORMATS:
         if _module(fmt).detect(path):
             return fmt
