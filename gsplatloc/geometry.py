@@ -113,6 +113,17 @@ def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+def resize_intrinsics(K: np.ndarray, width: int, height: int, new_width: int, new_height: int) -> np.ndarray:
+    """K [3,3] of an image of ``width`` x ``height`` resized to ``new_width`` x ``new_height``.
+
+    Exact in the COLMAP pixel convention (pixel centres at +0.5): rows 0 and 1 of K scale
+    by the width and height ratios. Returns a new array."""
+    K = np.array(K, dtype=np.float64)
+    K[0] *= new_width / width
+    K[1] *= new_height / height
+    return K
+
+
 def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Project world points [P,3] -> pixels [P,2] and camera depth z [P]."""
     Xc = np.asarray(points, dtype=np.float64) @ np.asarray(R).T + np.asarray(t)

@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 from ..errors import GsplatlocError
+from ..util import atomic_write_text
 
 
 def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
@@ -65,7 +66,7 @@ def cmd_build_map(args: argparse.Namespace) -> int:
 def _localizer(map_path: Path, device: str):
     from ..localize import Localizer
     from ..mapping import GaussianMap
-    from ..mapping.trainer import resolve_device
+    from ..util import resolve_device
 
     dev = resolve_device(device)
     return Localizer(GaussianMap.load(map_path, device=dev), device=dev)
@@ -128,15 +129,10 @@ def cmd_localize(args: argparse.Namespace) -> int:
         else:
             failed.append((name, res.reason))
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text("".join(f"{ln}\n" for ln in lines))
-    import os
-
-    os.replace(tmp, out)
+    atomic_write_text(out, "".join(f"{ln}\n" for ln in lines))
     fail_path = out.with_name(out.stem + ".unlocalized.txt")
     if failed:
-        fail_path.write_text("# queries that were NOT localized: name reason\n"
+        atomic_write_text(fail_path, "# queries that were NOT localized: name reason\n"
                              + "".join(f"{n} {r}\n" for n, r in failed))
     elif fail_path.exists():
         fail_path.unlink()

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ..errors import GsplatlocError
+from ..util import to_jsonable
 
 #: the demo's CPU settings: the whole demo in under 5 minutes on a 2-core machine
 DEMO_CPU = dict(iterations=1000, max_side=320, feature_max_side=640, max_gaussians=60_000)
@@ -76,7 +77,7 @@ def run_demo(out: Path, scene_path: Optional[Path] = None, iterations: Optional[
     loc = Localizer(gm, device=cfg.device)
     report, results = evaluate(loc, scene, VARIANTS, map_path=str(map_dir), progress=progress, record=True,
                                return_results=True)
-    report["settings"] = {"mapping": gm.meta["training"], "localizer": _jsonable_config(loc.config)}
+    report["settings"] = {"mapping": gm.meta["training"], "localizer": to_jsonable(loc.config)}
     t0 = _stage("localized every query with coarse, base and fine", t0)
     print(format_table(report))
     # ---------------------------------------------------------------- figures
@@ -153,8 +154,3 @@ def _warp_figure(loc, frames, results, path: Path) -> Path:
         rgb = loc._render(pose[0], pose[1], K, W, H, features=False).rgb.clamp(0, 1).cpu().numpy()
         renders.append((f"{label}: {100 * dt:.2f} cm, {dr:.2f} deg", rgb))
     return figures.warp_at_work(img, renders, path, title=f"warp refinement on {f.name}")
-
-
-def _jsonable_config(cfg) -> dict:
-    d = dataclasses.asdict(cfg)
-    return d

@@ -7,22 +7,10 @@ from typing import Optional
 import numpy as np
 
 from ..errors import SceneError
-from ..geometry import intrinsics_matrix
+from ..geometry import intrinsics_matrix, resize_intrinsics
+from .imageio import image_header, image_size
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
-
-
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file without decoding all of it."""
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except FileNotFoundError:
-        raise SceneError(f"{path}: image not found") from None
-    except Exception:
-        raise SceneError(f"{path}: unreadable image") from None
 
 
 def parse_intrinsics(text: str) -> np.ndarray:
@@ -68,13 +56,8 @@ def read_colmap_cameras(path: Path) -> list[tuple[int, int, np.ndarray]]:
 def exif_intrinsics(path: Path) -> np.ndarray:
     """Approximate K from EXIF: 35 mm-equivalent focal length (or focal length and sensor
     resolution), principal point at the image centre. Approximate by nature."""
-    from PIL import Image
-
-    w, h = image_size(path)
-    with Image.open(path) as im:
-        exif = im.getexif()
-        sub = exif.get_ifd(0x8769) if hasattr(exif, "get_ifd") else {}
-    tags = {**dict(exif), **dict(sub)}
+    hdr = image_header(path)
+    w, h, tags = hdr.width, hdr.height, hdr.tags
     f35 = tags.get(0xA405)  # FocalLengthIn35mmFilm
     f_px = None
     if f35:
@@ -102,10 +85,7 @@ def intrinsics_for_image(path: Path, intrinsics: Optional[str] = None, camera: O
             return same[0]
         if len(cams) == 1:  # one camera at another resolution: scale it
             cw, ch, K = cams[0]
-            K = K.copy()
-            K[0] *= w / cw
-            K[1] *= h / ch
-            return K
+            return resize_intrinsics(K, cw, ch, w, h)
         raise SceneError(f"{camera}: no camera of size {w}x{h} for {path}")
     if exif:
         return exif_intrinsics(path)

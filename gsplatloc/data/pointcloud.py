@@ -29,11 +29,11 @@ from typing import Optional
 import numpy as np
 
 from ..errors import SceneError
+from ..util.constants import SH_C0
 
 log = logging.getLogger(__name__)
 
 DEFAULT_GREY = 128
-SH_C0 = 0.28209479177387814  # the zeroth spherical-harmonic basis value (3DGS colour DC)
 
 __all__ = ["read_point_cloud", "write_ply_points", "write_pcd_points", "lzf_decompress"]
 

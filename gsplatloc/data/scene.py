@@ -16,7 +16,8 @@ import cv2
 import numpy as np
 
 from ..errors import SceneError
-from ..geometry import camera_center, check_rotation, intrinsics_matrix, viewmat
+from ..geometry import camera_center, check_rotation, intrinsics_matrix, resize_intrinsics, viewmat
+from .imageio import read_image  # noqa: F401  (re-exported)
 
 cv2.setNumThreads(1)
 
@@ -51,8 +52,8 @@ class Camera:
 
     def resized(self, width: int, height: int) -> "Camera":
         """The same camera for an image resized to width x height (exact in this convention)."""
-        sx, sy = width / self.width, height / self.height
-        return Camera(int(width), int(height), self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
+        K = resize_intrinsics(self.K, self.width, self.height, width, height)
+        return Camera(int(width), int(height), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
 
     def with_max_side(self, max_side: Optional[int]) -> "Camera":
         """Resize so the longer side is at most ``max_side`` (None or larger: unchanged)."""
@@ -210,28 +211,6 @@ class Scene:
 
 
 # --------------------------------------------------------------------------- image helpers
-
-
-def read_image(path: Path) -> np.ndarray:
-    """RGB uint8 [H,W,3] from any format OpenCV reads; one-line error otherwise."""
-    path = Path(path)
-    if not path.is_file():
-        raise SceneError(f"{path}: image not found")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0 or img.ndim not in (2, 3):
-        raise SceneError(f"{path}: unreadable image")
-    if img.dtype == np.uint16:
-        img = (img.astype(np.float32) / 257.0).round().astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise SceneError(f"{path}: unsupported image sample type {img.dtype}")
-    if img.ndim == 2:
-        return np.repeat(img[:, :, None], 3, axis=2)
-    if img.shape[2] == 4:  # RGBA (e.g. NeRF synthetic): composite onto white
-        a = img[:, :, 3:4].astype(np.float32) / 255.0
-        img = (img[:, :, :3].astype(np.float32) * a + 255.0 * (1.0 - a)).round().astype(np.uint8)
-    elif img.shape[2] == 1:
-        return np.repeat(img, 3, axis=2)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def resize_to(img: np.ndarray, camera: Camera, interpolation: int) -> np.ndarray:

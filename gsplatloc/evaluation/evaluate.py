@@ -5,17 +5,14 @@
 """
 from __future__ import annotations
 
-import json
 import math
-import os
-from pathlib import Path
 from typing import Iterable, Sequence
 
-import numpy as np
 from tqdm.auto import tqdm
 
 from ..errors import GsplatlocError
 from ..localize.localizer import STAGES, VARIANTS, LocalizationResult, Localizer
+from ..util import write_json  # noqa: F401  (re-exported: the report writer)
 from .metrics import RECALL_THRESHOLDS, median, pose_error, summarize
 
 
@@ -97,21 +94,3 @@ def format_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def write_json(obj: dict, path: Path) -> None:
-    """Write JSON atomically (temporary file, then rename). Infinite errors are written as
-    JSON ``Infinity`` (Python's json reads them back as float('inf'))."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_default))
-    os.replace(tmp, path)
-
-
-def _default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

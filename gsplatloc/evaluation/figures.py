@@ -8,6 +8,7 @@ from typing import Sequence
 import numpy as np
 
 from ..geometry import camera_center
+from ..util import atomic_path
 from .metrics import pose_error
 
 COLORS = {"coarse": "#d62728", "base": "#1f77b4", "fine": "#2ca02c", "adam": "#9467bd"}
@@ -23,11 +24,8 @@ def _plt():
 
 
 def _save(fig, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
     _plt().close(fig)
     return path
 

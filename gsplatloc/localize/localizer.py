@@ -22,9 +22,10 @@ import torch.nn.functional as F
 
 from ..errors import GsplatlocError
 from ..features import get_extractor, image_to_tensor
-from ..geometry import camera_center, rotation_angle_deg, rotmat_to_quat
+from ..geometry import camera_center, resize_intrinsics, rotation_angle_deg, rotmat_to_quat
 from ..mapping.gaussians import GaussianMap
-from ..mapping.trainer import resolve_device
+from ..util import resolve_device
+from ..util.constants import REFERENCE_SIDE_PX
 from .matching import match_descriptors, normalize_features
 from .pnp import PnPConfig, PnPResult, solve_pnp
 from .warp import WarpConfig, refine
@@ -127,7 +128,7 @@ class Localizer:
         self.map = gmap.to(self.device)
         self.config = config or LocalizerConfig()
         if self.config.max_side is None:
-            self.config = dataclasses.replace(self.config, max_side=int(gmap.meta.get("feature_resolution", 640)))
+            self.config = dataclasses.replace(self.config, max_side=int(gmap.meta.get("feature_resolution", REFERENCE_SIDE_PX)))
         if self.config.warp_max_side is None:
             side = gmap.meta.get("training", {}).get("max_side") or self.config.max_side
             self.config = dataclasses.replace(self.config, warp_max_side=int(side))
@@ -168,9 +169,7 @@ class Localizer:
             s = max_side / max(H, W)
             w2, h2 = max(32, round(W * s)), max(32, round(H * s))
             image = cv2.resize(image, (w2, h2), interpolation=cv2.INTER_AREA)
-            K = K.copy()
-            K[0] *= w2 / W
-            K[1] *= h2 / H
+            K = resize_intrinsics(K, W, H, w2, h2)
         return image, K, s
 
     def _fail(self, name: str, reason: str, timer: _Timer, t_start: float, diag: dict, n_inl: int = 0):
@@ -229,10 +228,7 @@ class Localizer:
         H, W = image.shape[:2]
         s = self.config.verify_scale
         w, h = max(16, round(W * s)), max(16, round(H * s))
-        Ks = K.copy()
-        Ks[0] *= w / W
-        Ks[1] *= h / H
-        out = self._render(R, t, Ks, w, h, features=False)
+        out = self._render(R, t, resize_intrinsics(K, W, H, w, h), w, h, features=False)
         timer.add("render", t0)
         q = torch.from_numpy(cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)).float().mean(-1) / 255.0
         r = out.rgb.clamp(0, 1).mean(-1).cpu()
@@ -252,9 +248,7 @@ class Localizer:
         cfg = self.config
         s = cfg.fine_scale
         w2, h2 = max(16, round(width * s)), max(16, round(height * s))
-        Ks = K.copy()
-        Ks[0] *= w2 / width
-        Ks[1] *= h2 / height
+        Ks = resize_intrinsics(K, width, height, w2, h2)
         pnp_cfg = dataclasses.replace(cfg.pnp, max_reproj_error=cfg.fine_reproj_error)
         n_inl = diag.get("num_inliers", 0)
         its = 0
@@ -318,9 +312,7 @@ class Localizer:
             s = side / max(width, height)
             w2, h2 = max(32, round(width * s)), max(32, round(height * s))
             query = F.interpolate(query.permute(2, 0, 1)[None], (h2, w2), mode="area")[0].permute(1, 2, 0)
-            K = K.copy()
-            K[0] *= w2 / width
-            K[1] *= h2 / height
+            K = resize_intrinsics(K, width, height, w2, h2)
             if geo is not None:
                 geo = (geo[0], geo[1] * np.array([w2 / width, h2 / height]))
             width, height = w2, h2

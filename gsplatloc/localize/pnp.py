@@ -7,6 +7,7 @@ from typing import Optional
 import numpy as np
 
 from ..geometry import quat_to_rotmat
+from ..util.constants import REFERENCE_SIDE_PX
 
 
 @dataclass
@@ -48,7 +49,7 @@ def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, width: 
         return PnPResult(None, None, np.zeros(m, bool), 0, False, f"too few matches ({m} < {max(4, cfg.min_inliers)})")
     camera = {"model": "PINHOLE", "width": int(width), "height": int(height),
               "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
-    thr = cfg.max_reproj_error * (max(width, height) / 640.0 if cfg.scale_with_image else 1.0)
+    thr = cfg.max_reproj_error * (max(width, height) / REFERENCE_SIDE_PX if cfg.scale_with_image else 1.0)
     ransac = {"max_reproj_error": float(thr), "max_iterations": int(cfg.max_iterations),
               "min_iterations": int(min(cfg.min_iterations, cfg.max_iterations)),
               "success_prob": float(cfg.success_prob), "seed": int(cfg.seed)}

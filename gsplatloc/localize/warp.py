@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from ..geometry import quat_to_rotmat_torch, so3_exp_torch
+from ..util.constants import REFERENCE_SIDE_PX
 
 
 @dataclass
@@ -290,7 +291,7 @@ def refine_gauss_newton(query: torch.Tensor, rgb: torch.Tensor, depth: torch.Ten
         W0 = query.shape[1]
         for i, level in enumerate(levels):
             sc = level.width / W0
-            geos[i] = _Geo(Xr, uv0 * sc, cfg.geo_sigma_px * level.width / 640.0)
+            geos[i] = _Geo(Xr, uv0 * sc, cfg.geo_sigma_px * level.width / REFERENCE_SIDE_PX)
         lam_g = cfg.geo_weight
 
     def score(level_i, Rr, tr, abv):

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Union
@@ -18,9 +17,10 @@ import numpy as np
 import torch
 
 from ..errors import MapError
+from ..util import atomic_path, dumps_json
+from ..util.constants import SH_C0
 
 FORMAT_VERSION = 1
-SH_C0 = 0.28209479177387814  # Y_0^0
 
 
 def rgb_to_sh_dc(rgb: torch.Tensor) -> torch.Tensor:
@@ -169,9 +169,8 @@ class GaussianMap:
         """Write ``path/map.ply`` and ``path/map.json`` (temporary files, then rename)."""
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        ply, js = path / "map.ply", path / "map.json"
-        tmp_ply, tmp_js = path / ".map.ply.tmp", path / ".map.json.tmp"
-        try:
+        # both files are renamed only after both were written (json first, then ply)
+        with atomic_path(path / "map.ply") as tmp_ply, atomic_path(path / "map.json") as tmp_js:
             _write_ply(self, tmp_ply)
             meta = {
                 "format_version": FORMAT_VERSION,
@@ -184,13 +183,7 @@ class GaussianMap:
                 "training": self.meta.get("training", {}),
             }
             meta.update({k: v for k, v in self.meta.items() if k not in meta})
-            tmp_js.write_text(json.dumps(_jsonable(meta), indent=2))
-            os.replace(tmp_ply, ply)
-            os.replace(tmp_js, js)
-        finally:
-            for t in (tmp_ply, tmp_js):
-                if t.exists():
-                    t.unlink()
+            tmp_js.write_text(dumps_json(meta))
         return path
 
     @staticmethod
@@ -229,20 +222,6 @@ class GaussianMap:
 
 
 # ---------------------------------------------------------------------- PLY
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, Path):
-        return str(x)
-    return x
 
 
 def _ply_fields(n_rest: int, dim: int) -> list[str]:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import random
 import time
 from dataclasses import asdict, dataclass
@@ -41,6 +40,8 @@ from ..features import DESCRIPTOR_DIM, get_extractor, image_to_tensor, sample_de
 from ..data.scene import Frame, Scene
 from .gaussians import GaussianMap
 from .strategy import DensifyConfig, DensifyStrategy
+from ..util import atomic_path, resolve_device
+from ..util.constants import REFERENCE_SIDE_PX
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -51,7 +52,7 @@ class TrainConfig:
 
     iterations: int = 2000
     max_side: int = 320  # training render resolution (longer image side)
-    feature_max_side: int = 640  # XFeat targets are computed at this resolution
+    feature_max_side: int = REFERENCE_SIDE_PX  # XFeat targets are computed at this resolution
     sh_degree: int = 3
     sh_increase_every: int = 400
     lambda_dssim: float = 0.2
@@ -93,16 +94,6 @@ def cpu_or_gpu_defaults(device: str = "auto") -> TrainConfig:
         return TrainConfig(iterations=15_000, max_side=640, feature_max_side=640, max_gaussians=1_000_000,
                            device=dev)
     return TrainConfig(device=dev)
-
-
-def resolve_device(device: str) -> str:
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise GsplatlocError("--device cuda requested but CUDA is not available (use --device cpu)")
-    if device not in ("cpu",) and not device.startswith("cuda"):
-        raise GsplatlocError(f"unknown device {device!r} (auto, cpu or cuda)")
-    return device
 
 
 def scene_extent(frames: list[Frame]) -> float:
@@ -324,9 +315,8 @@ class Trainer:
         self.log = list(state.get("log", []))
 
     def save_checkpoint(self, path: Path) -> None:
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            torch.save(self.state_dict(), tmp)
 
 
 def _adam(groups: list) -> torch.optim.Optimizer:

@@ -73,7 +73,9 @@ import numpy as np
 from ..errors import SceneError
 from ..geometry import orthonormalize
 from ..data.scene import Frame
+from ..data.imageio import image_header
 from ..data.writer import write_canonical_scene
+from ..util import to_jsonable, write_json
 
 SFM_VERSION = 1
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
@@ -124,27 +126,13 @@ class SfmReport:
         d = dataclasses.asdict(self)
         d["out"] = str(self.out)
         d["num_mapping"] = self.num_mapping
-        return _jsonable(d)
+        return to_jsonable(d)
 
     def summary(self) -> str:
         return (f"sfm: {self.num_registered}/{self.num_images} images registered "
                 f"({self.num_mapping} mapping, {len(self.queries)} query), {self.num_points} points "
                 f"({self.num_points_sfm} in the SfM model), reprojection error "
                 f"{self.mean_reprojection_error:.3f} px, {self.matcher} matching, {self.time_s:.1f} s -> {self.out}")
-
-
-def _jsonable(o):
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, Path):
-        return str(o)
-    if isinstance(o, (np.floating, float)):
-        return None if not math.isfinite(float(o)) else float(o)
-    if isinstance(o, np.integer):
-        return int(o)
-    return o
 
 
 # --------------------------------------------------------------------------- images / matcher choice
@@ -238,17 +226,13 @@ def _image_info(path: Path) -> Optional[tuple[int, int, tuple]]:
     from PIL import Image
 
     try:
-        with Image.open(path) as im:
-            w, h = im.size
-            exif = im.getexif() if hasattr(im, "getexif") else {}
-            make, model = str(exif.get(271, "")).strip(), str(exif.get(272, "")).strip()
+        hdr = image_header(path)
+        w, h = hdr.width, hdr.height
+        make, model = hdr.make_model
+        try:
+            focal = f"{float(hdr.tags[37386]):.3f}" if 37386 in hdr.tags else ""
+        except (TypeError, ValueError, ZeroDivisionError):
             focal = ""
-            try:
-                sub = exif.get_ifd(0x8769) if hasattr(exif, "get_ifd") else {}
-                if 37386 in sub:
-                    focal = f"{float(sub[37386]):.3f}"
-            except Exception:
-                focal = ""
         with Image.open(path) as im:
             im.verify()  # PNG: chunk CRCs; a truncated JPEG passes here and is caught after extraction
         return int(w), int(h), (make, model, focal)
@@ -452,7 +436,7 @@ def run_sfm(
                 shutil.rmtree(frames_dir, ignore_errors=True)
                 vkey_path.unlink(missing_ok=True)
                 extract_frames(src, frames_dir, fps=fps, blur_threshold=blur_threshold, progress=progress)
-                vkey_path.write_text(json.dumps(vkey))
+                write_json(vkey, vkey_path, indent=None)
             stage["frames"] = time.time() - t
             img_dir = frames_dir
             frames_from_video = len(list_images(frames_dir))
@@ -517,8 +501,8 @@ def run_sfm(
                                      num_threads, say, stage)
             model_path.mkdir(parents=True, exist_ok=True)
             rec.write_binary(str(model_path))
-            (work / "sfm_info.json").write_text(json.dumps(_jsonable(meta)))
-            key_path.write_text(json.dumps(key))
+            write_json(meta, work / "sfm_info.json", indent=None)
+            write_json(key, key_path, indent=None)
 
         # ---- 5. queries and mapping-only points
         reg_ids = sorted(rec.reg_image_ids())
@@ -659,8 +643,8 @@ def _read_json(path: Path):
 def _patch_scene_json(out: Path, sfm_updates: dict) -> None:
     sj = out / "scene.json"
     meta = _read_json(sj) or {}
-    meta.setdefault("sfm", {}).update(_jsonable(sfm_updates))
-    sj.write_text(json.dumps(meta, indent=2))
+    meta.setdefault("sfm", {}).update(to_jsonable(sfm_updates))
+    write_json(meta, sj)
 
 
 def _resize_copy(src: Path, dst: Path, max_side: int) -> None:

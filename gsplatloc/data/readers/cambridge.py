@@ -40,6 +40,7 @@ import numpy as np
 
 from ...errors import SceneError
 from ...geometry import quat_to_rotmat
+from ..imageio import image_size
 from ..scene import Camera, Distortion, Frame, Scene, undistorted_camera
 
 log = logging.getLogger(__name__)
@@ -217,17 +218,6 @@ class NVM:
             pts.append(np.full(nm, p, np.int64))
             uvs.append(m[:, 2:4])
         self._set_points(xyz, rgb, np.concatenate(cams), np.concatenate(pts), np.concatenate(uvs))
-
-
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) from the file header (no decoding); one-line error if unreadable."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            return int(im.width), int(im.height)
-    except (OSError, UnidentifiedImageError):
-        raise SceneError(f"{path}: unreadable image") from None
 
 
 def read(

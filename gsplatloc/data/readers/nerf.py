@@ -49,6 +49,7 @@ import numpy as np
 
 from ...errors import SceneError
 from ...geometry import is_rotation, opengl_c2w_to_w2c, orthonormalize
+from ..imageio import image_size
 from ..scene import Camera, Distortion, Frame, Scene, undistorted_camera
 
 log = logging.getLogger(__name__)
@@ -82,16 +83,6 @@ def _resolve_image(base: Path, file_path: str, where: str) -> Path:
         if q.is_file():
             return q
     raise SceneError(f"{p}: image listed in {where} but absent")
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            return int(im.width), int(im.height)
-    except (OSError, UnidentifiedImageError):
-        raise SceneError(f"{path}: unreadable image") from None
 
 
 def _num(d: dict, key: str, where: str) -> Optional[float]:
@@ -174,7 +165,7 @@ def _frames(json_path: Path, undistort: str) -> tuple[list[Frame], dict]:
         M = M.copy()
         M[:3, :3] = orthonormalize(M[:3, :3])
         R, t = opengl_c2w_to_w2c(M)
-        W, H = _image_size(img)
+        W, H = image_size(img)
         native, dist = _camera(meta, fr, W, H, undistort, where)
         depth, dscale = None, 1000.0
         if fr.get("depth_file_path"):

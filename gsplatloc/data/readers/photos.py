@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Optional
 
 from ...errors import SceneError
+from ...util import write_json
 from ..scene import Scene
 from ...sfm.pipeline import IMAGE_EXTENSIONS, file_stamp, list_images, run_sfm
 
@@ -154,4 +155,4 @@ def _write_want(scene_dir: Path, want: dict) -> None:
     sj = scene_dir / "scene.json"
     meta = json.loads(sj.read_text())
     meta["sfm"]["request"] = want
-    sj.write_text(json.dumps(meta, indent=2))
+    write_json(meta, sj)
