@@ -186,11 +186,15 @@ def _args(s):
             s["width"], s["height"])
 
 
-def test_auto_on_cpu_is_the_torch_backend(clean_env):
+def test_auto_on_cpu_is_a_cpu_backend(clean_env):
+    """"auto" on CPU tensors: the compiled backend where it builds, else torch; never gsplat."""
     s = make_scene(40, 24, 20, seed=1)
-    assert rasterize_mod.resolve_backend("auto", "cpu") == "torch"
+    clean_env.setattr(rasterize_mod, "gsplat_status", lambda: pytest.fail("probed"))
+    expected = "cpp" if rasterize_mod.cpp_status()[0] else "torch"
+    assert rasterize_mod.resolve_backend("auto", "cpu") == expected
     a = rasterize(*_args(s), features=s["features"], background=s["background"], backend="auto")
-    b = rasterize(*_args(s), features=s["features"], background=s["background"], backend="torch")
+    b = rasterize(*_args(s), features=s["features"], background=s["background"],
+                  backend=expected)
     for key in ("rgb", "depth", "alpha", "features", "radii", "means2d"):
         assert torch.equal(getattr(a, key), getattr(b, key)), key
 

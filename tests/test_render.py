@@ -24,6 +24,14 @@ rasterize_mod = importlib.import_module("gsplatloc.render.rasterize")  # not the
 TILE = 16
 
 
+@pytest.fixture(autouse=True)
+def _torch_backend(monkeypatch):
+    """These are tests of the PyTorch backend: "auto" on CPU tensors resolves to it here
+    (the compiled backend has its own tests, tests/test_render_cpp.py)."""
+    monkeypatch.setattr(rasterize_mod, "cpp_status",
+                        lambda: (False, "test_render.py tests the PyTorch backend"))
+
+
 # --------------------------------------------------------------------------- reference
 
 

@@ -1,4 +1,4 @@
-"""Differentiable 3D Gaussian rasterizer (plain PyTorch; runs on any device).
+"""Differentiable 3D Gaussian rasterizer (PyTorch on any device; compiled CPU backend).
 
     from gsplatloc.render import rasterize
     out = rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height,
@@ -8,7 +8,8 @@ See :func:`rasterize` for shapes and conventions. This package never imports gsp
 """
 from __future__ import annotations
 
-from .rasterize import RenderOutput, rasterize
+from .output import RenderOutput
+from .rasterize import rasterize
 from .sh import eval_sh
 
 __all__ = ["RenderOutput", "eval_sh", "rasterize"]

@@ -56,6 +56,8 @@ from typing import Optional
 import torch
 from torch import Tensor
 
+from .output import RenderOutput
+
 __all__ = ["MIN_VERSION", "TILE_SIZE", "gsplat_status", "rasterize_gsplat"]
 
 #: the gsplat API used here (radii [C,N,2], isect_tiles(n_images=...)) is gsplat 1.5's
@@ -139,8 +141,6 @@ def _render(means, quats, scales, opacities, colors, viewmat, K, width, height, 
             feature_pixels, near_plane, far_plane, eps2d):
     from gsplat import (fully_fused_projection, isect_offset_encode, isect_tiles, rasterize_to_pixels,
                         spherical_harmonics)
-
-    from .rasterize import RenderOutput
 
     dev = means.device
     f32 = torch.float32

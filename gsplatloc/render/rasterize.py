@@ -5,29 +5,34 @@ Two backends behind one contract:
 * "torch": plain PyTorch (any device): EWA projection with autograd
   (:mod:`.projection`), 16x16 tile binning (:mod:`.tiles`) and front-to-back compositing
   with an analytic backward pass (:mod:`.composite`).
+* "cpp": the same pipeline with tile binning and compositing (forward and backward)
+  compiled in C++/OpenMP for CPU tensors (:mod:`.cpp_backend`; built on first use).
 * "gsplat": gsplat's CUDA kernels (:mod:`.gsplat_backend`; the optional extra
   ``gsplatloc[cuda]``), for CUDA tensors. Its few semantic differences (alpha clamp
   0.999, opacity-aware tile culling, float32) are listed in that module.
 
 ``backend="auto"`` (the default) picks gsplat for CUDA tensors when gsplat imports and
-its CUDA extension loads (probed once per process), else torch. The environment
-variable ``GSPLATLOC_RENDER_BACKEND`` (auto | torch | gsplat) sets what "auto" means;
-``torch`` also disables gsplat altogether (an explicit ``backend="gsplat"`` then raises),
-a switch for machines where gsplat's first-use compilation must not run.
-gsplat is never imported by ``import gsplatloc`` or ``gsplatloc.render``.
+its CUDA extension loads (probed once per process), cpp for CPU tensors when the
+extension builds and loads (once per process; else one RuntimeWarning), else torch.
+The environment variable ``GSPLATLOC_RENDER_BACKEND`` (auto | torch | cpp | gsplat)
+sets what "auto" means; ``torch`` also disables gsplat and cpp altogether (an explicit
+``backend="gsplat"`` or ``"cpp"`` then raises), a switch for machines where first-use
+compilation must not run. gsplat is never imported, and nothing is compiled, by
+``import gsplatloc`` or ``gsplatloc.render``.
 """
 from __future__ import annotations
 
 import os
 import warnings
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from ..errors import GsplatlocError
 from .composite import ALPHA_MIN, composite
+from .cpp_backend import composite_cpp, cpp_status
 from .gsplat_backend import gsplat_status, rasterize_gsplat
+from .output import RenderOutput
 from .projection import project_gaussians
 from .sh import eval_sh, num_sh_bases
 from .tiles import plan_subset, plan_tiles
@@ -35,16 +40,17 @@ from .tiles import plan_subset, plan_tiles
 __all__ = ["BACKENDS", "BACKEND_ENV", "BackendUnavailableError", "RenderOutput", "rasterize",
            "resolve_backend"]
 
-BACKENDS = ("auto", "torch", "gsplat")
-#: environment variable that sets what backend="auto" means (auto | torch | gsplat)
+BACKENDS = ("auto", "torch", "cpp", "gsplat")
+#: environment variable that sets what backend="auto" means (auto | torch | cpp | gsplat)
 BACKEND_ENV = "GSPLATLOC_RENDER_BACKEND"
 #: compositing block (pixels); 16x16-tile semantics are kept whatever the block size
 BLOCK_SIZE = 8
 
 
 class BackendUnavailableError(GsplatlocError, NotImplementedError):
-    """The requested render backend cannot run here (no CUDA tensors, gsplat missing or
-    its CUDA extension not built, or disabled by ``GSPLATLOC_RENDER_BACKEND=torch``)."""
+    """The requested render backend cannot run here (gsplat: no CUDA tensors, gsplat
+    missing or its CUDA extension not built; cpp: not CPU tensors or the extension did
+    not build; either disabled by ``GSPLATLOC_RENDER_BACKEND=torch``)."""
 
 
 _warned_fallback = False
@@ -58,11 +64,14 @@ def _env_backend() -> str:
 
 
 def resolve_backend(backend: str = "auto", device=None) -> str:
-    """The backend :func:`rasterize` uses for tensors on ``device``: "torch" or "gsplat".
+    """The backend :func:`rasterize` uses for tensors on ``device``: "torch", "cpp" or
+    "gsplat".
 
-    "auto" -> ``GSPLATLOC_RENDER_BACKEND`` if set to torch / gsplat, else gsplat on CUDA
-    when it is usable (see :func:`gsplat_status`; a one-time warning says why not), else
-    torch. An explicit "gsplat" that cannot run raises :class:`BackendUnavailableError`.
+    "auto" -> ``GSPLATLOC_RENDER_BACKEND`` if set to torch / cpp / gsplat, else gsplat on
+    CUDA when it is usable (see :func:`gsplat_status`), cpp on CPU when the compiled
+    backend builds and loads (see :func:`~.cpp_backend.cpp_status`), else torch (a
+    one-time warning says why not). An explicit "gsplat" or "cpp" that cannot run raises
+    :class:`BackendUnavailableError`.
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
@@ -72,18 +81,11 @@ def resolve_backend(backend: str = "auto", device=None) -> str:
         backend = env
     if backend == "torch":
         return "torch"
-    if backend == "gsplat":
-        if device.type != "cuda":
-            raise BackendUnavailableError(
-                f"backend='gsplat' needs CUDA tensors (these are on {device}) and the optional "
-                "gsplat package (pip install 'gsplatloc[cuda]'); use backend='torch' or 'auto'")
-        if env == "torch":
-            raise BackendUnavailableError(f"backend='gsplat' is disabled by {BACKEND_ENV}=torch")
-        ok, why = gsplat_status()
-        if not ok:
-            raise BackendUnavailableError(f"backend='gsplat' cannot run: {why}")
-        return "gsplat"
-    # auto
+    if backend in ("gsplat", "cpp"):
+        _require(backend, device, env)
+        return backend
+    if device.type == "cpu":
+        return "cpp" if cpp_status()[0] else "torch"
     if device.type != "cuda":
         return "torch"
     ok, why = gsplat_status()
@@ -97,32 +99,20 @@ def resolve_backend(backend: str = "auto", device=None) -> str:
     return "torch"
 
 
-@dataclass
-class RenderOutput:
-    """Result of :func:`rasterize` for one camera.
-
-    Attributes:
-        rgb: [H,W,3] colour, composited over the background.
-        features: [H,W,D] feature map, or [P,D] at ``feature_pixels``, or None when no
-            features were given. Composited over a zero background.
-        depth: [H,W] expected depth sum(w_i z_i) / sum(w_i); 0 where alpha is 0.
-        alpha: [H,W] accumulated opacity 1 - T.
-        radii: [N] int32 screen radius in pixels, 0 for culled Gaussians.
-        visible: [N] bool, radii > 0.
-        means2d: [N,2] projected centres in pixels, a non-leaf tensor of the graph:
-            call ``out.means2d.retain_grad()`` before ``backward()`` to read the
-            screen-space gradient (3DGS densification).
-        depths: [N] camera-space depth of every Gaussian centre.
-    """
-
-    rgb: Tensor
-    features: Tensor | None
-    depth: Tensor
-    alpha: Tensor
-    radii: Tensor
-    visible: Tensor
-    means2d: Tensor
-    depths: Tensor
+def _require(backend: str, device: torch.device, env: str) -> None:
+    """Raise :class:`BackendUnavailableError` unless the explicit ``backend`` can run."""
+    if backend == "gsplat" and device.type != "cuda":
+        raise BackendUnavailableError(
+            f"backend='gsplat' needs CUDA tensors (these are on {device}) and the optional "
+            "gsplat package (pip install 'gsplatloc[cuda]'); use backend='torch' or 'auto'")
+    if backend == "cpp" and device.type != "cpu":
+        raise BackendUnavailableError(
+            f"backend='cpp' needs CPU tensors (these are on {device}); use backend='auto'")
+    if env == "torch":
+        raise BackendUnavailableError(f"backend={backend!r} is disabled by {BACKEND_ENV}=torch")
+    ok, why = gsplat_status() if backend == "gsplat" else cpp_status()
+    if not ok:
+        raise BackendUnavailableError(f"backend={backend!r} cannot run: {why}")
 
 
 def _check_inputs(means, quats, scales, opacities, colors, viewmat, K, features,
@@ -201,10 +191,11 @@ def rasterize(
             composited at these pixels only and ``out.features`` is [P,D].
         near_plane, far_plane: depth range; Gaussians outside are culled.
         eps2d: dilation added to the diagonal of every 2D covariance (pixels^2).
-        backend: "auto" | "torch" | "gsplat" (see :func:`resolve_backend`): "auto" picks
-            gsplat's CUDA kernels for CUDA tensors when gsplat is installed and its
-            extension loads, else the PyTorch backend. The differences between the two
-            are listed in :mod:`gsplatloc.render.gsplat_backend`.
+        backend: "auto" | "torch" | "cpp" | "gsplat" (see :func:`resolve_backend`):
+            "auto" picks gsplat's CUDA kernels for CUDA tensors when gsplat is installed
+            and its extension loads, the compiled CPU backend for CPU tensors when it
+            builds, else the PyTorch backend. torch and cpp agree to float rounding; the
+            differences of gsplat are listed in :mod:`gsplatloc.render.gsplat_backend`.
 
     Returns:
         :class:`RenderOutput` (rgb [H,W,3], features [H,W,D] | [P,D] | None,
@@ -215,37 +206,40 @@ def rasterize(
     width, height = int(width), int(height)
     _check_inputs(means, quats, scales, opacities, colors, viewmat, K, features,
                   background, sh_degree, feature_pixels, width, height)
-    if resolve_backend(backend, means.device) == "gsplat" and means.shape[0] > 0:
+    chosen = resolve_backend(backend, means.device)
+    if chosen == "gsplat" and means.shape[0] > 0:
         return rasterize_gsplat(means, quats, scales, opacities, colors, viewmat, K, width,
                                 height, features, background, sh_degree, feature_pixels,
                                 near_plane, far_plane, eps2d)
-    return _rasterize_torch(means, quats, scales, opacities, colors, viewmat, K, width,
+    return _rasterize_local(means, quats, scales, opacities, colors, viewmat, K, width,
                             height, features, background, sh_degree, feature_pixels,
-                            near_plane, far_plane, eps2d)
+                            near_plane, far_plane, eps2d, use_cpp=chosen == "cpp")
 
 
-def _rasterize_torch(means, quats, scales, opacities, colors, viewmat, K, width, height,
+def _gaussian_colors(means, colors, viewmat, sh_degree, dtype) -> Tensor:
+    """[N,3] RGB per Gaussian: the colours, or SH evaluated towards the camera."""
+    if sh_degree is None:
+        return colors.to(dtype)
+    R, t = viewmat[:3, :3], viewmat[:3, 3]
+    cam_center = -(R.transpose(0, 1) @ t)
+    sh = eval_sh(sh_degree, colors.to(dtype), means - cam_center)
+    return torch.clamp_min(sh + 0.5, 0.0)
+
+
+def _rasterize_local(means, quats, scales, opacities, colors, viewmat, K, width, height,
                      features, background, sh_degree, feature_pixels, near_plane,
-                     far_plane, eps2d) -> RenderOutput:
-    dtype, device = means.dtype, means.device
+                     far_plane, eps2d, use_cpp=False) -> RenderOutput:
+    """The torch and cpp backends: projection and SH in autograd, then compositing."""
+    dtype = means.dtype
     K = K.to(dtype)
     viewmat = viewmat.to(dtype)
     opacities = opacities.to(dtype)
     proj = project_gaussians(means, quats, scales, viewmat, K, width, height,
                              near_plane=near_plane, far_plane=far_plane, eps2d=eps2d)
-
-    if sh_degree is not None:
-        R, t = viewmat[:3, :3], viewmat[:3, 3]
-        cam_center = -(R.transpose(0, 1) @ t)
-        sh = eval_sh(sh_degree, colors.to(dtype), means - cam_center)
-        rgb_g = torch.clamp_min(sh + 0.5, 0.0)
-    else:
-        rgb_g = colors.to(dtype)
-
+    rgb_g = _gaussian_colors(means, colors, viewmat, sh_degree, dtype)
     # Only Gaussians that can reach alpha >= 1/255 somewhere are binned; the lists hold
     # indices into the full arrays, so that nothing [N, D]-sized is gathered or scattered.
     active = proj.visible & (opacities.detach() >= ALPHA_MIN)
-    idx = torch.nonzero(active).squeeze(1)
     z = proj.depths
     base_vals = torch.cat([rgb_g, z[:, None], torch.ones_like(z)[:, None]], dim=1)
     if features is None:
@@ -253,24 +247,37 @@ def _rasterize_torch(means, quats, scales, opacities, colors, viewmat, K, width,
     else:
         mode = "full" if feature_pixels is None else "subset"
         feat_vals = features.to(dtype)
-    with torch.no_grad():
-        plan = plan_tiles(proj.means2d[idx], proj.radii[idx], z[idx], width, height,
-                          conics=proj.conics[idx], opacities=opacities[idx],
-                          block=BLOCK_SIZE, slot_budget=_slot_budget(device), index=idx)
-    subsets = None
-    subset_size = 0
-    if mode == "subset":
-        subsets = plan_subset(plan, feature_pixels.to(device))
-        subset_size = int(feature_pixels.shape[0])
-    rgb, dsum, alpha, feats = composite(proj.means2d, proj.conics, opacities, base_vals,
-                                        feat_vals, plan, mode=mode, subsets=subsets,
-                                        subset_size=subset_size)
+    if use_cpp:
+        rgb, dsum, alpha, feats = composite_cpp(
+            proj.means2d, proj.conics, opacities, proj.radii, z, active, base_vals,
+            feat_vals, width, height, mode, feature_pixels)
+    else:
+        rgb, dsum, alpha, feats = _composite_torch(proj, opacities, active, base_vals,
+                                                   feat_vals, width, height, mode,
+                                                   feature_pixels)
     if background is not None:
         rgb = rgb + (1.0 - alpha)[..., None] * background.to(dtype)
     depth = dsum / alpha.clamp_min(1e-10)
     return RenderOutput(rgb=rgb, features=feats if mode != "none" else None, depth=depth,
                         alpha=alpha, radii=proj.radii, visible=proj.visible,
                         means2d=proj.means2d, depths=proj.depths)
+
+
+def _composite_torch(proj, opacities, active, base_vals, feat_vals, width, height, mode,
+                     feature_pixels):
+    device = base_vals.device
+    idx = torch.nonzero(active).squeeze(1)
+    with torch.no_grad():
+        plan = plan_tiles(proj.means2d[idx], proj.radii[idx], proj.depths[idx], width,
+                          height, conics=proj.conics[idx], opacities=opacities[idx],
+                          block=BLOCK_SIZE, slot_budget=_slot_budget(device), index=idx)
+    subsets = None
+    subset_size = 0
+    if mode == "subset":
+        subsets = plan_subset(plan, feature_pixels.to(device))
+        subset_size = int(feature_pixels.shape[0])
+    return composite(proj.means2d, proj.conics, opacities, base_vals, feat_vals, plan,
+                     mode=mode, subsets=subsets, subset_size=subset_size)
 
 
 def _slot_budget(device: torch.device) -> int:

@@ -1,0 +1,328 @@
+"""Tests of the compiled CPU backend ("cpp") of gsplatloc.render.rasterize.
+
+Parity with the PyTorch backend (outputs and gradients w.r.t. every input, float64 and
+float32, D = 64 (the specialised kernel) and other D, full and subset features), with
+the slow per-pixel reference of tests/test_render.py, edge cases (image sizes not
+multiples of 16, empty tiles, empty / fully culled scenes, Gaussians behind the camera,
+tiny and huge scales), float64 gradcheck through the compiled autograd Function, the
+selection rules and the fallback when the extension cannot be built.
+
+The first test builds the extension (cached under ~/.cache/gsplatloc; about 40 s on two
+cores the first time on a machine).
+"""
+from __future__ import annotations
+
+import importlib
+import subprocess
+import sys
+import warnings
+
+import pytest
+import torch
+
+from gsplatloc.render import rasterize
+from test_render import _maxdiff, _reference, _tiny_scene, make_scene
+
+rasterize_mod = importlib.import_module("gsplatloc.render.rasterize")  # not the function
+cpp_backend = importlib.import_module("gsplatloc.render.cpp_backend")
+ENV = rasterize_mod.BACKEND_ENV
+GRAD_KEYS = ("means", "quats", "scales", "opacities", "colors", "features", "background",
+             "viewmat")
+OUT_KEYS = ("rgb", "depth", "alpha", "features")
+
+
+def test_extension_builds_and_auto_selects_it(monkeypatch):
+    ok, why = cpp_backend.cpp_status()
+    assert ok, why
+    monkeypatch.delenv(ENV, raising=False)
+    assert rasterize_mod.resolve_backend("auto", "cpu") == "cpp"
+    assert rasterize_mod.resolve_backend("cpp", "cpu") == "cpp"
+    assert rasterize_mod.resolve_backend("torch", "cpu") == "torch"
+
+
+def test_import_builds_nothing():
+    code = ("import sys, gsplatloc.render as r, gsplatloc.render.cpp_backend as c; "
+            "assert not c._state; assert 'torch.utils.cpp_extension' not in sys.modules; "
+            "assert not any(m.startswith('gsplatloc_render_cpu') for m in sys.modules)")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.fixture()
+def built():
+    ok, why = cpp_backend.cpp_status()
+    if not ok:
+        pytest.skip(f"compiled backend unavailable: {why} (test_extension_builds fails)")
+
+
+def _render(scene, backend, **kw):
+    s = dict(scene)
+    return rasterize(s.pop("means"), s.pop("quats"), s.pop("scales"), s.pop("opacities"),
+                     s.pop("colors"), s.pop("viewmat"), s.pop("K"), s.pop("width"),
+                     s.pop("height"), features=s.pop("features"),
+                     background=s.pop("background"), backend=backend, **kw)
+
+
+def _assert_same_outputs(a, b, tol):
+    for key in OUT_KEYS:
+        if getattr(a, key) is None:
+            assert getattr(b, key) is None, key
+            continue
+        assert getattr(a, key).shape == getattr(b, key).shape, key
+        assert getattr(a, key).dtype == getattr(b, key).dtype, key
+        assert _maxdiff(getattr(a, key), getattr(b, key)) <= tol, key
+    assert torch.equal(a.radii, b.radii) and torch.equal(a.visible, b.visible)
+    assert torch.equal(a.means2d, b.means2d) and torch.equal(a.depths, b.depths)
+
+
+def _grads(scene, backend, keys=GRAD_KEYS, seed=0, **kw):
+    ins = {k: scene[k].clone().requires_grad_(True) for k in keys}
+    out = _render(dict(scene, **ins), backend, **kw)
+    out.means2d.retain_grad()
+    g = torch.Generator().manual_seed(seed)
+    loss = 0.0
+    for t in (out.rgb, out.features, out.depth, out.alpha):
+        if t is not None:
+            loss = loss + (t * torch.randn(t.shape, generator=g, dtype=t.dtype)).sum()
+    loss.backward()
+    grads = {k: ins[k].grad for k in keys}
+    grads["means2d"] = out.means2d.grad
+    return grads
+
+
+def _assert_same_grads(ga, gb, rel):
+    for k in ga:
+        assert gb[k] is not None, k
+        scale = float(ga[k].abs().max()) + 1e-12
+        assert _maxdiff(ga[k], gb[k]) / scale <= rel, k
+
+
+# --------------------------------------------------------------------------- forward
+
+
+@pytest.mark.parametrize("W,H,n,seed,D", [(16, 16, 60, 0, 5), (37, 23, 150, 1, 64),
+                                          (70, 45, 400, 3, 3), (100, 33, 900, 5, 64),
+                                          (8, 40, 120, 6, 1)])
+def test_matches_torch_and_reference(built, W, H, n, seed, D):
+    scene = make_scene(n, W, H, seed=seed, D=D, behind=5)
+    a = _render(scene, "torch")
+    b = _render(scene, "cpp")
+    _assert_same_outputs(a, b, 1e-10)
+    ref = _reference(scene)
+    for key in OUT_KEYS:
+        assert _maxdiff(getattr(b, key), ref[key]) < 1e-4, key
+    assert torch.equal(b.radii, ref["radii"])
+
+
+@pytest.mark.parametrize("D", [64, 7])
+def test_float32_matches_torch(built, D):
+    scene = make_scene(600, 83, 61, seed=7, D=D, behind=3)
+    s32 = {k: (v.float() if torch.is_tensor(v) else v) for k, v in scene.items()}
+    a = _render(s32, "torch")
+    b = _render(s32, "cpp")
+    assert b.rgb.dtype == torch.float32 and b.features.dtype == torch.float32
+    _assert_same_outputs(a, b, 2e-4)
+    ga = _grads(s32, "torch")
+    gb = _grads(s32, "cpp")
+    _assert_same_grads(ga, gb, 1e-3)
+
+
+def test_feature_pixels_subset(built):
+    W, H = 53, 38
+    scene = make_scene(300, W, H, seed=8, D=64)
+    g = torch.Generator().manual_seed(0)
+    pix = torch.randint(0, W * H, (200,), generator=g)
+    pix = torch.cat([pix, pix[:20], torch.tensor([0, W * H - 1, W - 1])])  # duplicates, corners
+    a = _render(scene, "torch", feature_pixels=pix)
+    b = _render(scene, "cpp", feature_pixels=pix)
+    assert b.features.shape == (pix.numel(), 64)
+    _assert_same_outputs(a, b, 1e-10)
+    full = _render(scene, "cpp")
+    assert _maxdiff(b.features, full.features.reshape(-1, 64)[pix]) < 1e-12
+    empty = _render(scene, "cpp", feature_pixels=torch.zeros(0, dtype=torch.long))
+    assert empty.features.shape == (0, 64)
+    with pytest.raises(ValueError, match="out of range"):
+        _render(scene, "cpp", feature_pixels=torch.tensor([W * H]))
+
+
+def test_no_features_and_zero_dim(built):
+    scene = make_scene(100, 30, 20, seed=9)
+    a = _render(dict(scene, features=None), "torch")
+    b = _render(dict(scene, features=None), "cpp")
+    _assert_same_outputs(a, b, 1e-10)
+    z = _render(dict(scene, features=scene["features"][:, :0]), "cpp")
+    assert z.features.shape == (20, 30, 0)
+
+
+# --------------------------------------------------------------------------- edge cases
+
+
+def _edge_scenes():
+    base = make_scene(200, 45, 29, seed=10, D=4, behind=20)
+    empty = {k: (v[:0] if torch.is_tensor(v) and k not in ("viewmat", "K", "background")
+                 else v) for k, v in base.items()}
+    behind = dict(base, means=base["means"] - 100.0 * base["viewmat"][2, :3])  # all z < 0
+    corner = make_scene(80, 70, 50, seed=11, D=4)
+    corner["means"] = corner["means"] * 0.1  # a small cluster: most tiles empty
+    faint = dict(base, opacities=torch.full_like(base["opacities"], 0.003))  # < 1/255
+    sizes = base["scales"].clone()
+    sizes[::3] *= 1e-4  # far below a pixel
+    sizes[1::7] *= 40.0  # covering the image
+    degenerate = dict(base, scales=sizes)
+    flat = base["scales"].clone()
+    flat[:, 2] = 0.0  # zero-thickness discs (eps2d keeps them rendered)
+    return {"empty": empty, "behind": behind, "corner": corner, "faint": faint,
+            "degenerate": degenerate, "flat": dict(base, scales=flat)}
+
+
+@pytest.mark.parametrize("name", ["empty", "behind", "corner", "faint", "degenerate", "flat"])
+def test_edge_cases_match_torch(built, name):
+    scene = _edge_scenes()[name]
+    a = _render(scene, "torch")
+    b = _render(scene, "cpp")
+    _assert_same_outputs(a, b, 1e-10)
+    if name in ("empty", "behind", "faint"):
+        assert not b.alpha.any() and torch.equal(b.rgb, a.rgb)
+    if name == "empty":
+        return
+    _assert_same_grads(_grads(scene, "torch"), _grads(scene, "cpp"), 1e-9)
+    pix = torch.arange(0, scene["width"] * scene["height"], 7)
+    a = _render(scene, "torch", feature_pixels=pix)
+    b = _render(scene, "cpp", feature_pixels=pix)
+    _assert_same_outputs(a, b, 1e-10)
+
+
+# --------------------------------------------------------------------------- gradients
+
+
+@pytest.mark.parametrize("seed,D,mode,sh_degree", [(0, 64, "full", None), (1, 5, "subset", 3),
+                                                   (2, 64, "subset", 1), (3, 4, "none", 0),
+                                                   (4, 3, "full", 2)])
+def test_gradients_match_torch(built, seed, D, mode, sh_degree):
+    W, H = 41, 35
+    scene = make_scene(300, W, H, seed=30 + seed, D=D, behind=4, sh_degree=sh_degree)
+    kw = {"sh_degree": sh_degree}
+    if mode == "none":
+        scene["features"] = None
+    if mode == "subset":
+        g = torch.Generator().manual_seed(seed)
+        kw["feature_pixels"] = torch.randint(0, W * H, (W * H // 5,), generator=g)
+    keys = tuple(k for k in GRAD_KEYS if not (k == "features" and mode == "none"))
+    ga = _grads(scene, "torch", keys, seed=seed, **kw)
+    gb = _grads(scene, "cpp", keys, seed=seed, **kw)
+    _assert_same_grads(ga, gb, 1e-9)
+
+
+def test_gradients_match_reference_autograd(built):
+    scene = make_scene(250, 48, 40, seed=21, D=4, behind=3)
+    g = torch.Generator().manual_seed(1)
+    w = {k: torch.randn(s, generator=g, dtype=torch.float64)
+         for k, s in (("rgb", (40, 48, 3)), ("features", (40, 48, 4)), ("depth", (40, 48)),
+                      ("alpha", (40, 48)))}
+
+    def grads(render_fn):
+        ins = {k: scene[k].clone().requires_grad_(True) for k in GRAD_KEYS}
+        o = render_fn(dict(scene, **ins))
+        o = o if isinstance(o, dict) else o.__dict__
+        sum(((o[k] * w[k]).sum() for k in w)).backward()
+        return {k: ins[k].grad for k in GRAD_KEYS}
+
+    _assert_same_grads(grads(_reference), grads(lambda s: _render(s, "cpp")), 1e-8)
+
+
+def test_gradcheck_through_rasterize(built):
+    scene = _tiny_scene(0)
+    pix = torch.tensor([0, 5, 30, 100, 250, 479, 300, 5])
+    inputs = tuple(scene[k].clone().requires_grad_(True) for k in GRAD_KEYS)
+
+    def fn(*args):
+        s = dict(scene, **dict(zip(GRAD_KEYS, args)))
+        o = _render(s, "cpp")
+        o2 = _render(s, "cpp", feature_pixels=pix)
+        return o.rgb, o.features, o.depth, o.alpha, o2.features
+
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5,
+                                    fast_mode=True)
+
+
+def test_gradcheck_compiled_function(built):
+    """The autograd Function itself, on screen-space inputs (float64)."""
+    g = torch.Generator().manual_seed(3)
+    dt = torch.float64
+    W, H, n, D = 21, 18, 6, 3
+    means2d = (torch.rand(n, 2, generator=g, dtype=dt) * torch.tensor([W, H])).requires_grad_()
+    conics = torch.stack([torch.full((n,), 0.02, dtype=dt), torch.full((n,), 0.004, dtype=dt),
+                          torch.full((n,), 0.03, dtype=dt)], 1)
+    conics = (conics * (1 + torch.rand(n, 3, generator=g, dtype=dt))).requires_grad_()
+    opac = (0.2 + 0.5 * torch.rand(n, generator=g, dtype=dt)).requires_grad_()
+    base = torch.rand(n, 5, generator=g, dtype=dt).requires_grad_()
+    feat = torch.randn(n, D, generator=g, dtype=dt).requires_grad_()
+    radii = torch.full((n,), 30, dtype=torch.int32)
+    depths = torch.rand(n, generator=g, dtype=dt)
+    active = torch.ones(n, dtype=torch.bool)
+
+    for mode, pix in (("full", None), ("subset", torch.tensor([3, 40, 40, 377]))):
+        def fn(m2, cn, op, bv, fv, mode=mode, pix=pix):
+            return cpp_backend.composite_cpp(m2, cn, op, radii, depths, active, bv, fv, W, H,
+                                             mode, pix)
+
+        assert torch.autograd.gradcheck(fn, (means2d, conics, opac, base, feat), eps=1e-6,
+                                        atol=1e-6, rtol=1e-5)
+
+
+def test_thread_count_invariance(built):
+    scene = make_scene(500, 64, 48, seed=12, D=64)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        a, ga = _render(scene, "cpp"), _grads(scene, "cpp")
+        torch.set_num_threads(2)
+        b, gb = _render(scene, "cpp"), _grads(scene, "cpp")
+    finally:
+        torch.set_num_threads(before)
+    _assert_same_outputs(a, b, 0.0)
+    _assert_same_grads(ga, gb, 1e-12)
+
+
+# --------------------------------------------------------------------------- selection
+
+
+@pytest.fixture()
+def fresh_status(monkeypatch):
+    """A process state in which the extension has not been loaded yet."""
+    monkeypatch.setattr(cpp_backend, "_state", {})
+    monkeypatch.delenv(ENV, raising=False)
+    return monkeypatch
+
+
+def test_fallback_when_the_build_fails(fresh_status):
+    def broken(verbose=False):
+        raise RuntimeError("Error building extension: c++: command not found")
+
+    fresh_status.setattr(cpp_backend, "load_extension", broken)
+    scene = make_scene(150, 37, 23, seed=1, D=5)
+    with pytest.warns(RuntimeWarning, match="command not found") as rec:
+        out = _render(scene, "auto")
+    assert len([w for w in rec if issubclass(w.category, RuntimeWarning)]) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no second warning
+        assert rasterize_mod.resolve_backend("auto", "cpu") == "torch"
+        again = _render(scene, "auto")
+    ref = _reference(scene)
+    for key in OUT_KEYS:
+        assert _maxdiff(getattr(out, key), ref[key]) < 1e-4, key
+        assert torch.equal(getattr(out, key), getattr(again, key))
+    with pytest.raises(rasterize_mod.BackendUnavailableError, match="command not found"):
+        _render(scene, "cpp")
+
+
+def test_environment_variable(fresh_status, built):
+    fresh_status.setenv(ENV, "cpp")
+    assert rasterize_mod.resolve_backend("auto", "cpu") == "cpp"
+    with pytest.raises(rasterize_mod.BackendUnavailableError, match="CPU tensors"):
+        rasterize_mod.resolve_backend("auto", "cuda")
+    fresh_status.setenv(ENV, "torch")  # disables the compiled backend: never even built
+    fresh_status.setattr(cpp_backend, "_state", {})
+    fresh_status.setattr(rasterize_mod, "cpp_status", lambda: pytest.fail("probed"))
+    assert rasterize_mod.resolve_backend("auto", "cpu") == "torch"
+    with pytest.raises(rasterize_mod.BackendUnavailableError, match="disabled"):
+        rasterize_mod.resolve_backend("cpp", "cpu")
