@@ -25,6 +25,7 @@ from ..features import get_extractor, image_to_tensor
 from ..geometry import camera_center, resize_intrinsics, rotation_angle_deg, rotmat_to_quat
 from ..mapping.gaussians import GaussianMap
 from ..util import resolve_device
+from ..util.config import ConfigError, check_config
 from ..util.constants import REFERENCE_SIDE_PX
 from .matching import match_descriptors, normalize_features
 from .pnp import PnPConfig, PnPResult, solve_pnp
@@ -32,6 +33,14 @@ from .warp import WarpConfig, refine
 
 VARIANTS = ("coarse", "base", "fine")
 STAGES = ("features", "matching", "pnp", "render", "refine", "total")
+
+
+#: a Fine step is refused when it lowers the photometric verification NCC by more than this
+NCC_DROP_TOLERANCE = 0.02
+#: fewer rendered pixels than this (alpha and depth valid) and a render is not scored / matched
+MIN_VALID_PIXELS = 50
+#: smallest side of a downscaled query (warp, max_side) and of a low-resolution render
+MIN_QUERY_SIDE, MIN_RENDER_SIDE = 32, 16
 
 
 @dataclass
@@ -74,7 +83,23 @@ class LocalizerConfig:
     # sharpest there): None = the map's training render side; measured on the generated
     # room (map trained at 320 px): 0.59 cm median at 320 px vs. 0.93 cm at 640 px
     warp_max_side: Optional[int] = None
-    backend: str = "auto"
+    backend: str = "auto"  # render backend, see gsplatloc.render.resolve_backend
+
+    def __post_init__(self) -> None:
+        check_config(self, integers=("top_k", "max_side", "coarse_hypotheses", "fine_iterations", "warp_max_side"),
+                     positive=("top_k", "max_side", "verify_scale", "coarse_hypotheses", "fine_scale",
+                               "fine_reproj_error", "fine_max_move", "fine_max_rotation_deg", "warp_max_side"),
+                     nonnegative=("fine_iterations", "fine_stop_translation", "fine_stop_rotation_deg", "min_opacity",
+                                  "geo_tolerance"),
+                     unit=("ratio", "fine_min_alpha", "hypotheses_below_ratio", "verify_scale", "fine_scale"))
+        if not -1.0 <= self.min_similarity <= 1.0:
+            raise ConfigError(f"LocalizerConfig.min_similarity = {self.min_similarity}: must be in [-1, 1]")
+        if self.verify_ncc is not None and not -1.0 <= self.verify_ncc <= 1.0:
+            raise ConfigError(f"LocalizerConfig.verify_ncc = {self.verify_ncc}: must be in [-1, 1] or None")
+        from ..render.rasterize import BACKENDS
+
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"LocalizerConfig.backend = {self.backend!r}: expected one of {', '.join(BACKENDS)}")
 
 
 @dataclass
@@ -167,7 +192,7 @@ class Localizer:
         s = 1.0
         if max_side and max(H, W) > max_side:
             s = max_side / max(H, W)
-            w2, h2 = max(32, round(W * s)), max(32, round(H * s))
+            w2, h2 = max(MIN_QUERY_SIDE, round(W * s)), max(MIN_QUERY_SIDE, round(H * s))
             image = cv2.resize(image, (w2, h2), interpolation=cv2.INTER_AREA)
             K = resize_intrinsics(K, W, H, w2, h2)
         return image, K, s
@@ -227,13 +252,13 @@ class Localizer:
         t0 = time.perf_counter()
         H, W = image.shape[:2]
         s = self.config.verify_scale
-        w, h = max(16, round(W * s)), max(16, round(H * s))
+        w, h = max(MIN_RENDER_SIDE, round(W * s)), max(MIN_RENDER_SIDE, round(H * s))
         out = self._render(R, t, resize_intrinsics(K, W, H, w, h), w, h, features=False)
         timer.add("render", t0)
         q = torch.from_numpy(cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)).float().mean(-1) / 255.0
         r = out.rgb.clamp(0, 1).mean(-1).cpu()
         valid = out.alpha.cpu() > 0.5
-        if int(valid.sum()) < 50:
+        if int(valid.sum()) < MIN_VALID_PIXELS:
             return -1.0
         a = q[valid] - q[valid].mean()
         b = r[valid] - r[valid].mean()
@@ -247,7 +272,7 @@ class Localizer:
         with ``image``, if the photometric verification score does not drop."""
         cfg = self.config
         s = cfg.fine_scale
-        w2, h2 = max(16, round(width * s)), max(16, round(height * s))
+        w2, h2 = max(MIN_RENDER_SIDE, round(width * s)), max(MIN_RENDER_SIDE, round(height * s))
         Ks = resize_intrinsics(K, width, height, w2, h2)
         pnp_cfg = dataclasses.replace(cfg.pnp, max_reproj_error=cfg.fine_reproj_error)
         n_inl = diag.get("num_inliers", 0)
@@ -263,7 +288,7 @@ class Localizer:
             t0 = timer.add("render", t0)
             valid = ((out.alpha > cfg.fine_min_alpha) & (out.depth > 0)).reshape(-1)
             idx = valid.nonzero()[:, 0]
-            if idx.numel() < 50:
+            if idx.numel() < MIN_VALID_PIXELS:
                 break
             fmap = F.normalize(out.features.reshape(-1, out.features.shape[-1])[idx], dim=-1)
             m = match_descriptors(kp.descriptors, fmap, cfg.min_similarity, cfg.ratio, cfg.mutual)
@@ -287,7 +312,7 @@ class Localizer:
                 break
             if verify:
                 ncc = self.verify(image, res.R, res.t, K, timer)
-                if ncc < ncc_now - 0.02:
+                if ncc < ncc_now - NCC_DROP_TOLERANCE:
                     diag["fine_rejected"] = f"verification dropped {ncc_now:.3f} -> {ncc:.3f}"
                     break
                 ncc_now = ncc
@@ -310,7 +335,7 @@ class Localizer:
         side = self.config.warp_max_side
         if side and max(width, height) > side:
             s = side / max(width, height)
-            w2, h2 = max(32, round(width * s)), max(32, round(height * s))
+            w2, h2 = max(MIN_QUERY_SIDE, round(width * s)), max(MIN_QUERY_SIDE, round(height * s))
             query = F.interpolate(query.permute(2, 0, 1)[None], (h2, w2), mode="area")[0].permute(1, 2, 0)
             K = resize_intrinsics(K, width, height, w2, h2)
             if geo is not None:

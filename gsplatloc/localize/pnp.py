@@ -7,6 +7,7 @@ from typing import Optional
 import numpy as np
 
 from ..geometry import quat_to_rotmat
+from ..util.config import check_config
 from ..util.constants import REFERENCE_SIDE_PX
 
 
@@ -20,6 +21,11 @@ class PnPConfig:
     min_inliers: int = 30  # below this the query is "not localized" ...
     min_inlier_ratio: float = 0.08  # ... and below this fraction of the matches (noise gives ~4%)
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_config(self, integers=("max_iterations", "min_iterations", "min_inliers", "seed"),
+                     positive=("max_reproj_error", "max_iterations", "min_inliers"),
+                     nonnegative=("min_iterations",), unit=("success_prob", "min_inlier_ratio"))
 
 
 @dataclass

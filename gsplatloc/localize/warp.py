@@ -20,18 +20,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Literal, Optional
 
 import torch
 import torch.nn.functional as F
 
 from ..geometry import quat_to_rotmat_torch, so3_exp_torch
+from ..util.config import ConfigError, check_config
 from ..util.constants import REFERENCE_SIDE_PX
 
 
 @dataclass
 class WarpConfig:
-    solver: str = "gn"  # "gn" | "adam"
+    solver: Literal["gn", "adam"] = "gn"  # robust Gauss-Newton/LM, or the paper's Adam
     levels: int = 4  # pyramid levels (GN), finest = full resolution
     iterations: tuple = (15, 12, 10, 8)  # GN iterations per level, coarse to fine
     max_pixels: int = 30_000  # reference pixels used per level (strongest gradients first)
@@ -50,6 +51,15 @@ class WarpConfig:
     adam_iterations: int = 250
     adam_lr: float = 1e-3
     record: bool = False  # keep the pose after every iteration (figures)
+
+    def __post_init__(self) -> None:
+        check_config(self, integers=("levels", "max_pixels", "min_valid", "adam_iterations"),
+                     positive=("levels", "max_pixels", "huber", "damping", "min_valid", "geo_sigma_px",
+                               "geo_huber", "adam_lr", "max_depth_edge"),
+                     nonnegative=("brightness_prior", "geo_weight", "adam_iterations"), unit=("min_alpha",))
+        its = tuple(self.iterations)
+        if not its or any(isinstance(i, bool) or not isinstance(i, int) or i < 0 for i in its):
+            raise ConfigError(f"WarpConfig.iterations = {self.iterations!r}: expected non-negative integers per level")
 
 
 @dataclass
@@ -256,6 +266,130 @@ def _geo_loss(r: torch.Tensor, k: float) -> float:
     return float(torch.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k)).mean())
 
 
+class _GNProblem:
+    """The robust alignment objective on every pyramid level: the photometric term
+    (:func:`_penalized`: Huber, out-of-image pixels penalised) plus, when Fine's matches
+    are given, ``lam_g`` x the robust reprojection term."""
+
+    def __init__(self, levels: list[_Level], cfg: WarpConfig, geo, R0: torch.Tensor, t0: torch.Tensor,
+                 query_width: int):
+        self.levels, self.cfg, self.k = levels, cfg, cfg.huber
+        self.n_par = 8 if cfg.affine_brightness else 6
+        self.geos: list = [None] * len(levels)
+        self.lam_g = 0.0
+        if geo is not None and len(geo[0]) >= 6:
+            X = levels[-1].X
+            Xw = torch.as_tensor(geo[0], dtype=X.dtype, device=X.device)
+            Xr = Xw @ R0.to(X.dtype).T + t0.to(X.dtype)
+            uv0 = torch.as_tensor(geo[1], dtype=X.dtype, device=X.device)
+            for i, level in enumerate(levels):
+                self.geos[i] = _Geo(Xr, uv0 * (level.width / query_width),
+                                    cfg.geo_sigma_px * level.width / REFERENCE_SIDE_PX)
+            self.lam_g = cfg.geo_weight
+
+    def loss(self, li: int, Rr, tr, ab, r=None, ok=None) -> float:
+        """Objective on level ``li`` at the relative pose (residuals reused when given)."""
+        if r is None:
+            r, _, ok = _residuals(self.levels[li], Rr, tr, ab, jacobian=False)
+        value = _penalized(r, ok, self.k)
+        if self.geos[li] is not None:
+            rg = _geo_residuals(self.geos[li], self.levels[li].K, Rr, tr, False)[0]
+            value += self.lam_g * _geo_loss(rg, self.cfg.geo_huber)
+        return value
+
+    def score(self, Rr, tr, ab) -> tuple[float, int]:
+        """(objective, valid pixels) at the finest level: how poses are compared."""
+        r, _, ok = _residuals(self.levels[-1], Rr, tr, ab, jacobian=False)
+        return self.loss(len(self.levels) - 1, Rr, tr, ab, r, ok), int(ok.sum())
+
+    def step(self, li: int, pose, r, J, lam: float) -> Optional[torch.Tensor]:
+        """LM increment [n_par] from the normal equations of the mean robust loss at
+        ``pose`` (residuals r [M,C], Jacobians J [M,C,8]); None if singular."""
+        cfg, n_par = self.cfg, self.n_par
+        Rc, tc, _ = pose
+        w = _robust(r, self.k)[0]
+        npix = max(self.levels[li].X.shape[0] * r.shape[1], 1)
+        Jm = J[..., :n_par].reshape(-1, n_par)
+        JtW = (Jm * w.reshape(-1)[:, None]).T
+        H = JtW @ Jm / npix
+        g = JtW @ r.reshape(-1) / npix
+        if self.geos[li] is not None:
+            rg, Jg = _geo_residuals(self.geos[li], self.levels[li].K, Rc, tc)
+            ag = rg.abs()
+            wg = torch.where(ag <= cfg.geo_huber, torch.ones_like(ag), cfg.geo_huber / ag.clamp_min(1e-12))
+            Jg = Jg.reshape(-1, 6)
+            JgW = (Jg * wg.reshape(-1)[:, None]).T * (self.lam_g / max(rg.numel(), 1))
+            H[:6, :6] += JgW @ Jg
+            g[:6] += JgW @ rg.reshape(-1)
+        H = H + lam * torch.diag(H.diagonal().clamp_min(1e-12))
+        if cfg.affine_brightness:  # weak prior keeps gain / bias near the current estimate
+            H[6:, 6:] += torch.eye(2, dtype=H.dtype, device=H.device) * cfg.brightness_prior
+        try:
+            return -torch.linalg.solve(H, g)
+        except RuntimeError:
+            return None
+
+
+def _apply(pose, delta: torch.Tensor, affine: bool):
+    """Left-multiply the pose by exp(delta[:6]); delta[6:8] updates (log gain, bias)."""
+    Rc, tc, abc = pose
+    dR = so3_exp_torch(delta[3:6])
+    return dR @ Rc, dR @ tc + delta[:3], (abc + delta[6:8] if affine else abc)
+
+
+def _lm_level(prob: _GNProblem, li: int, pose, iterations: int, best: list, record):
+    """Levenberg-Marquardt on level ``li`` from ``pose`` = (Rrel, trel, ab).
+
+    A step is accepted only if it lowers the level's objective (else the damping grows
+    tenfold and the step is retried). On the finest level every accepted pose is scored
+    and ``best`` = [score, pose, pixels] updated. Returns (last accepted pose, steps)."""
+    cfg, levels = prob.cfg, prob.levels
+    is_finest = li == len(levels) - 1
+    lam, steps, state = cfg.damping, 0, None
+    for _ in range(iterations):
+        if state is None:
+            r, J, ok = _residuals(levels[li], *pose)
+            if r.shape[0] < cfg.min_valid:
+                break
+            state = (r, J, prob.loss(li, pose[0], pose[1], pose[2], r, ok))
+        r, J, loss_c = state
+        delta = prob.step(li, pose, r, J, lam)
+        if delta is None:
+            break
+        cand = _apply(pose, delta, cfg.affine_brightness)
+        rn, Jn, okn = _residuals(levels[li], *cand)
+        steps += 1
+        loss_n = prob.loss(li, *cand, rn, okn) if rn.shape[0] >= cfg.min_valid else math.inf
+        if loss_n > loss_c:
+            lam *= 10  # rejected step: damp more and retry from the accepted iterate
+            if lam > 1e4:
+                break
+            continue
+        lam = max(lam / 3, 1e-8)
+        pose, state = cand, (rn, Jn, loss_n)
+        if record is not None:
+            record(pose)
+        if is_finest:
+            _keep_best(prob, pose, best)
+        if float(delta[:6].abs().max()) < 1e-7:
+            break
+    return pose, steps
+
+
+def _keep_best(prob: _GNProblem, pose, best: list) -> None:
+    sc, n_ok = prob.score(*pose)
+    if sc < best[0]:
+        best[:] = [sc, pose, n_ok]
+
+
+def _level_iterations(cfg: WarpConfig, num_levels: int) -> list[int]:
+    """``cfg.iterations`` matched to the pyramid actually built (coarse to fine)."""
+    its = list(cfg.iterations)
+    if len(its) < num_levels:
+        return [its[0]] * (num_levels - len(its)) + its
+    return its[-num_levels:]
+
+
 def refine_gauss_newton(query: torch.Tensor, rgb: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor,
                         K: torch.Tensor, R0: torch.Tensor, t0: torch.Tensor,
                         cfg: Optional[WarpConfig] = None, geo: Optional[tuple] = None) -> WarpResult:
@@ -275,105 +409,24 @@ def refine_gauss_newton(query: torch.Tensor, rgb: torch.Tensor, depth: torch.Ten
     levels = _pyramid(query.float(), rgb.float(), depth.float(), alpha.float(), K.float(), cfg, cfg.levels)
     for level in levels:
         level.X, level.ref, level.query, level.K = (x.to(dtype) for x in (level.X, level.ref, level.query, level.K))
-    Rrel = torch.eye(3, dtype=dtype, device=dev)
-    trel = torch.zeros(3, dtype=dtype, device=dev)
-    ab = torch.zeros(2, dtype=dtype, device=dev)
     finest = levels[-1]
     if finest.X.shape[0] < cfg.min_valid:
         return WarpResult(R0.clone(), t0.clone(), math.nan, math.nan, 0, int(finest.X.shape[0]), [])
-    k = cfg.huber
-    geos: list = [None] * len(levels)
-    lam_g = 0.0
-    if geo is not None and len(geo[0]) >= 6:
-        Xw = torch.as_tensor(geo[0], dtype=dtype, device=dev)
-        Xr = Xw @ R0.to(dtype).T + t0.to(dtype)
-        uv0 = torch.as_tensor(geo[1], dtype=dtype, device=dev)
-        W0 = query.shape[1]
-        for i, level in enumerate(levels):
-            sc = level.width / W0
-            geos[i] = _Geo(Xr, uv0 * sc, cfg.geo_sigma_px * level.width / REFERENCE_SIDE_PX)
-        lam_g = cfg.geo_weight
-
-    def score(level_i, Rr, tr, abv):
-        sc_, n_ = _score(levels[level_i], Rr, tr, abv, k)
-        if geos[level_i] is not None:
-            sc_ += lam_g * _geo_loss(_geo_residuals(geos[level_i], levels[level_i].K, Rr, tr, False)[0], cfg.geo_huber)
-        return sc_, n_
-
-    def _total(level, g_, r_, ok_, Rr, tr):
-        v = _penalized(r_, ok_, k)
-        if g_ is not None:
-            v += lam_g * _geo_loss(_geo_residuals(g_, level.K, Rr, tr, False)[0], cfg.geo_huber)
-        return v
-
-    fi = len(levels) - 1
-    init_score, n_ok = score(fi, Rrel, trel, ab)
-    best = (init_score, Rrel, trel, ab, n_ok)
-    n_par = 8 if cfg.affine_brightness else 6
-    its = list(cfg.iterations)
-    its = ([its[0]] * (len(levels) - len(its)) + its) if len(its) < len(levels) else its[-len(levels):]
-    history = []
+    prob = _GNProblem(levels, cfg, geo, R0, t0, query.shape[1])
+    pose = (torch.eye(3, dtype=dtype, device=dev), torch.zeros(3, dtype=dtype, device=dev),
+            torch.zeros(2, dtype=dtype, device=dev))
+    init_score, n_ok = prob.score(*pose)
+    best = [init_score, pose, n_ok]
+    history: list = []
+    record = (lambda p: history.append(_compose(p[0], p[1], R0, t0))) if cfg.record else None
     total = 0
-    for li, level in enumerate(levels):
-        is_finest = li == len(levels) - 1
-        lam = cfg.damping
-        state = None  # (pose, residuals, jacobian, weights, penalised loss) of the accepted iterate
-        for _ in range(its[li]):
-            if state is None:
-                r, J, ok = _residuals(level, Rrel, trel, ab)
-                if r.shape[0] < cfg.min_valid:
-                    break
-                state = ((Rrel, trel, ab), r, J, _robust(r, k)[0], _total(level, geos[li], r, ok, Rrel, trel))
-            (Rc, tc, abc), r, J, w, loss_c = state
-            # normal equations of the mean robust photometric loss (+ lam_g x mean reprojection loss)
-            npix = max(level.X.shape[0] * r.shape[1], 1)
-            Jm = J[..., :n_par].reshape(-1, n_par)
-            JtW = (Jm * w.reshape(-1)[:, None]).T
-            H = JtW @ Jm / npix
-            g = JtW @ r.reshape(-1) / npix
-            if geos[li] is not None:
-                rg, Jg = _geo_residuals(geos[li], level.K, Rc, tc)
-                ag = rg.abs()
-                wg = torch.where(ag <= cfg.geo_huber, torch.ones_like(ag), cfg.geo_huber / ag.clamp_min(1e-12))
-                Jg = Jg.reshape(-1, 6)
-                JgW = (Jg * wg.reshape(-1)[:, None]).T * (lam_g / max(rg.numel(), 1))
-                H[:6, :6] += JgW @ Jg
-                g[:6] += JgW @ rg.reshape(-1)
-            H = H + lam * torch.diag(H.diagonal().clamp_min(1e-12))
-            if cfg.affine_brightness:  # weak prior keeps gain / bias near the current estimate
-                H[6:, 6:] += torch.eye(2, dtype=dtype, device=dev) * cfg.brightness_prior
-            try:
-                delta = -torch.linalg.solve(H, g)
-            except RuntimeError:
-                break
-            dR = so3_exp_torch(delta[3:6])
-            Rn, tn = dR @ Rc, dR @ tc + delta[:3]
-            abn = abc + delta[6:8] if cfg.affine_brightness else abc
-            rn, Jn, okn = _residuals(level, Rn, tn, abn)
-            total += 1
-            loss_n = _total(level, geos[li], rn, okn, Rn, tn) if rn.shape[0] >= cfg.min_valid else math.inf
-            if loss_n > loss_c:
-                lam *= 10  # rejected step: damp more and retry from the accepted iterate
-                if lam > 1e4:
-                    break
-                continue
-            lam = max(lam / 3, 1e-8)
-            Rrel, trel, ab = Rn, tn, abn
-            state = ((Rn, tn, abn), rn, Jn, _robust(rn, k)[0], loss_n)
-            if cfg.record:
-                history.append(_compose(Rrel, trel, R0, t0))
-            if is_finest:
-                sc, n_ok = score(fi, Rrel, trel, ab)
-                if sc < best[0]:
-                    best = (sc, Rrel, trel, ab, n_ok)
-            if float(delta[:6].abs().max()) < 1e-7:
-                break
-        if not is_finest:
-            sc, n_ok = score(fi, Rrel, trel, ab)
-            if sc < best[0]:
-                best = (sc, Rrel, trel, ab, n_ok)
-    loss_f, Rrel, trel, ab, npx = best
-    photo = _score(finest, Rrel, trel, ab, k)[0] if lam_g > 0 else loss_f
+    for li, its in enumerate(_level_iterations(cfg, len(levels))):
+        pose, steps = _lm_level(prob, li, pose, its, best, record)
+        total += steps
+        if li < len(levels) - 1:
+            _keep_best(prob, pose, best)
+    loss_f, (Rrel, trel, ab), npx = best
+    photo = _score(finest, Rrel, trel, ab, prob.k)[0] if prob.lam_g > 0 else loss_f
     R, t = _compose(Rrel, trel, R0, t0)
     return WarpResult(R, t, loss_f, init_score, total, npx, history, photo)
 

@@ -19,6 +19,7 @@ from typing import Optional
 import torch
 
 from ..geometry import quat_to_rotmat_torch
+from ..util.config import check_config
 
 
 @dataclass
@@ -49,6 +50,13 @@ class DensifyConfig:
         reset = int(iterations * 0.35) if iterations >= 1000 else 10 ** 9
         return DensifyConfig(refine_start=start, refine_stop=stop, refine_every=every, reset_every=reset,
                              max_gaussians=max_gaussians)
+
+    def __post_init__(self) -> None:
+        check_config(self, integers=("refine_start", "refine_stop", "refine_every", "reset_every", "max_gaussians"),
+                     positive=("refine_every", "reset_every", "max_gaussians", "grow_grad2d", "grow_scale3d",
+                               "prune_scale3d", "prune_scale2d"),
+                     nonnegative=("refine_start", "refine_stop"),
+                     unit=("prune_opacity", "reset_opacity"))
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -28,7 +28,7 @@ import random
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import torch
@@ -41,6 +41,8 @@ from ..data.scene import Frame, Scene
 from .gaussians import GaussianMap
 from .strategy import DensifyConfig, DensifyStrategy
 from ..util import atomic_path, resolve_device
+from ..util.config import ConfigError, check_config
+from ..util.device import check_device_name
 from ..util.constants import REFERENCE_SIDE_PX
 
 CHECKPOINT = "checkpoint.pt"
@@ -57,9 +59,9 @@ class TrainConfig:
     sh_increase_every: int = 400
     lambda_dssim: float = 0.2
     feature_weight: float = 1.0
-    feature_loss: str = "subset"  # "subset" | "downsample"
+    feature_loss: Literal["subset", "downsample"] = "subset"
     feature_fraction: float = 1.0 / 16
-    feature_init: str = "sample"  # "sample" (XFeat of the frames seeing each point) | "zero"
+    feature_init: Literal["sample", "zero"] = "sample"  # sample: XFeat of the frames seeing each point
     depth_weight: float = 0.0
     init_opacity: float = 0.1
     max_init_points: int = 100_000
@@ -76,6 +78,18 @@ class TrainConfig:
     device: str = "auto"
     checkpoint_every: int = 500
     evaluate: bool = True
+
+    def __post_init__(self) -> None:
+        check_config(self, integers=("iterations", "max_side", "feature_max_side", "sh_degree", "sh_increase_every",
+                                     "max_init_points", "max_gaussians", "seed", "checkpoint_every"),
+                     positive=("iterations", "max_side", "feature_max_side", "sh_increase_every", "max_init_points",
+                               "max_gaussians", "lr_means", "lr_quats", "lr_scales", "lr_opacity", "lr_sh",
+                               "lr_features", "feature_fraction"),
+                     nonnegative=("feature_weight", "depth_weight", "lr_means_final", "checkpoint_every"),
+                     unit=("lambda_dssim", "feature_fraction", "init_opacity"))
+        if not 0 <= self.sh_degree <= 3:
+            raise ConfigError(f"TrainConfig.sh_degree = {self.sh_degree}: must be 0..3")
+        check_device_name(self.device)
 
     def resolved(self) -> "TrainConfig":
         dens = self.densify or DensifyConfig.for_iterations(self.iterations, self.max_gaussians)
@@ -264,12 +278,10 @@ class Trainer:
             if cfg.feature_loss == "subset":
                 target = feature_targets(view, pix, W, H)
                 floss = (out.features - target).abs().mean()
-            elif cfg.feature_loss == "downsample":
+            else:  # "downsample"
                 h, w = view.xfeat.shape[-2:]
                 pred = F.adaptive_avg_pool2d(out.features.permute(2, 0, 1)[None], (h, w))[0]
                 floss = (pred - view.xfeat.float()).abs().mean()
-            else:
-                raise GsplatlocError(f"unknown feature_loss {cfg.feature_loss!r}")
             loss = loss + cfg.feature_weight * floss
         if cfg.depth_weight > 0 and view.depth is not None:
             valid = (view.depth > 0) & (out.alpha.detach() > 0.5)
@@ -372,8 +384,6 @@ def initial_map(scene: Scene, cfg: TrainConfig, views: list[TrainView], rng: np.
     gm = GaussianMap.from_points(pts, cols, sh_degree=cfg.sh_degree, init_opacity=cfg.init_opacity, device=cfg.device)
     if cfg.feature_init == "sample":
         gm.features = sample_point_features(gm.means, views)
-    elif cfg.feature_init != "zero":
-        raise GsplatlocError(f"unknown feature_init {cfg.feature_init!r} (sample or zero)")
     return gm
 
 

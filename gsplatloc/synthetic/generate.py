@@ -123,6 +123,9 @@ class SyntheticConfig:
     edge_samples: int = 3  # sub-pixel rays per side on face-boundary pixels
     workers: int = min(2, os.cpu_count() or 1)  # render threads (output does not depend on it)
 
+    def __post_init__(self) -> None:
+        self.validate()
+
     def validate(self) -> None:
         for name in ("width", "height", "num_mapping", "num_query", "point_stride", "edge_samples", "workers"):
             val = getattr(self, name)

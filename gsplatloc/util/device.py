@@ -20,3 +20,12 @@ def resolve_device(device: str) -> str:
     if device != "cpu" and not device.startswith("cuda"):
         raise GsplatlocError(f"unknown device {device!r} (auto, cpu or cuda)")
     return device
+
+
+def check_device_name(device: str) -> str:
+    """A device option's spelling (auto, cpu, cuda, cuda:N), without asking for CUDA."""
+    ok = device in DEVICES or (isinstance(device, str) and device.startswith("cuda:")
+                               and device[5:].isdigit())
+    if not ok:
+        raise GsplatlocError(f"unknown device {device!r} (auto, cpu, cuda or cuda:N)")
+    return device

@@ -1,0 +1,109 @@
+"""Shared helpers: self-checking configs, atomic writes, JSON, device names."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from gsplatloc.errors import GsplatlocError
+from gsplatloc.localize import LocalizerConfig, PnPConfig, WarpConfig
+from gsplatloc.mapping import DensifyConfig, TrainConfig
+from gsplatloc.util import atomic_path, atomic_write_text, check_writable, to_jsonable, write_json
+from gsplatloc.util.config import ConfigError
+from gsplatloc.util.device import check_device_name
+
+
+@pytest.mark.parametrize("make, field", [
+    (lambda: TrainConfig(feature_loss="subst"), "feature_loss"),
+    (lambda: TrainConfig(feature_init="random"), "feature_init"),
+    (lambda: TrainConfig(iterations=0), "iterations"),
+    (lambda: TrainConfig(iterations=10.5), "iterations"),
+    (lambda: TrainConfig(sh_degree=4), "sh_degree"),
+    (lambda: TrainConfig(lambda_dssim=1.5), "lambda_dssim"),
+    (lambda: TrainConfig(lr_means=float("nan")), "lr_means"),
+    (lambda: WarpConfig(solver="lm"), "solver"),
+    (lambda: WarpConfig(iterations=(10, -1)), "iterations"),
+    (lambda: WarpConfig(min_alpha=2.0), "min_alpha"),
+    (lambda: LocalizerConfig(ratio=1.5), "ratio"),
+    (lambda: LocalizerConfig(top_k=0), "top_k"),
+    (lambda: LocalizerConfig(verify_ncc=3.0), "verify_ncc"),
+    (lambda: LocalizerConfig(backend="opengl"), "backend"),
+    (lambda: PnPConfig(min_inliers=0), "min_inliers"),
+    (lambda: PnPConfig(success_prob=1.5), "success_prob"),
+    (lambda: DensifyConfig(refine_every=0), "refine_every"),
+])
+def test_config_typos_fail_at_construction(make, field):
+    with pytest.raises(ConfigError) as e:
+        make()
+    msg = str(e.value)
+    assert "\n" not in msg and field in msg, msg
+    assert isinstance(e.value, GsplatlocError) and isinstance(e.value, ValueError)
+
+
+def test_literal_error_lists_the_choices():
+    with pytest.raises(ConfigError, match="'subset', 'downsample'"):
+        TrainConfig(feature_loss="full")
+
+
+def test_valid_configs_construct_and_replace():
+    import dataclasses
+
+    cfg = TrainConfig(iterations=10, feature_loss="downsample", device="cpu")
+    assert dataclasses.replace(cfg, iterations=20).iterations == 20
+    with pytest.raises(ConfigError):
+        dataclasses.replace(cfg, iterations=-1)  # replace re-validates
+    assert LocalizerConfig(ratio=None, verify_ncc=None, max_side=None).ratio is None
+    assert WarpConfig(solver="adam").solver == "adam"
+
+
+def test_device_names():
+    for ok in ("auto", "cpu", "cuda", "cuda:1"):
+        assert check_device_name(ok) == ok
+    for bad in ("gpu", "cuda:x", "CPU"):
+        with pytest.raises(GsplatlocError, match="unknown device"):
+            check_device_name(bad)
+    with pytest.raises(GsplatlocError):
+        TrainConfig(device="gpu")
+
+
+def test_atomic_write_keeps_old_file_on_error(tmp_path):
+    path = tmp_path / "out.txt"
+    atomic_write_text(path, "old\n")
+    with pytest.raises(RuntimeError):
+        with atomic_path(path) as tmp:
+            tmp.write_text("half-written")
+            raise RuntimeError("interrupted")
+    assert path.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.txt"]  # no temporary left
+
+
+def test_atomic_path_keeps_the_suffix(tmp_path):
+    with atomic_path(tmp_path / "fig.png") as tmp:
+        assert tmp.suffix == ".png" and tmp.parent == tmp_path and tmp.name != "fig.png"
+        tmp.write_bytes(b"x")
+    assert (tmp_path / "fig.png").read_bytes() == b"x"
+
+
+def test_json_numpy_paths_and_non_finite(tmp_path):
+    obj = {"a": np.float32(1.5), "b": np.arange(3), "c": (1, 2), "p": tmp_path,
+           "inf": math.inf, "ninf": np.float64(-np.inf), 3: np.int64(7), "ok": np.bool_(True)}
+    out = to_jsonable(obj)
+    assert out["a"] == 1.5 and out["b"] == [0, 1, 2] and out["c"] == [1, 2] and out["3"] == 7
+    assert out["p"] == str(tmp_path) and out["ok"] is True
+    path = write_json(obj, tmp_path / "x.json")
+    back = json.loads(path.read_text())
+    assert back["inf"] == math.inf and back["ninf"] == -math.inf  # written as Infinity, read back
+
+
+def test_check_writable(tmp_path):
+    assert check_writable(tmp_path / "sub" / "poses.txt") == tmp_path / "sub" / "poses.txt"
+    assert (tmp_path / "sub").is_dir() and not list((tmp_path / "sub").iterdir())  # probe removed
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(GsplatlocError, match="cannot write") as e:
+        check_writable(blocker / "poses.txt", "poses file")
+    assert "\n" not in str(e.value)
+    with pytest.raises(GsplatlocError, match="is a folder"):
+        check_writable(tmp_path)
