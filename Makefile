@@ -18,6 +18,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 test: $(VENV)/.installed
+	$(VENV)/bin/ruff check gsplatloc tests benchmarks
 	$(PY) -m pytest -q
 
 demo: $(VENV)/.installed

@@ -187,7 +187,6 @@ def test_depth_reprojection_is_exact(gen320, quantised):
     depth agrees: to float precision with float depth, to 1 mm with the PNG millimetres."""
     g, faces = gen320
     cam = g.mapping[0].camera
-    H, W = cam.height, cam.width
     checked = 0
     for fa, fb in _pairs(g):
         fb = fb or _nearest_mapping(g, fa)

@@ -121,7 +121,7 @@ def test_colmap_bad_input(colmap_scene, tmp_path):
     imgs = root / "sparse" / "0" / "images.txt"
     good = imgs.read_text()
     lines = good.splitlines()
-    i = next(k for k, l in enumerate(lines) if l and not l.startswith("#"))
+    i = next(k for k, ln in enumerate(lines) if ln and not ln.startswith("#"))
     tok = lines[i].split()
     tok[1:5] = ["2.0", "0", "0", "0"]
     lines[i] = " ".join(tok)
