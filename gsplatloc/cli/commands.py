@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 from ..errors import GsplatlocError
-from ..util import atomic_write_text
+from ..util import atomic_write_text, check_writable
 
 
 def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
@@ -32,6 +32,7 @@ def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
 def cmd_make_scene(args: argparse.Namespace) -> int:
     from ..synthetic import make_scene
 
+    check_writable(Path(args.out) / "scene.json", "scene folder")
     t = time.time()
     out = make_scene(args.out, seed=args.seed, overwrite=args.overwrite)
     from ..data import load_scene
@@ -44,6 +45,7 @@ def cmd_build_map(args: argparse.Namespace) -> int:
     from ..mapping import build_map
     from ..data import load_scene
 
+    check_writable(Path(args.out) / "map.json", "map folder")  # before any work
     options = {"query_every": args.query_every, "test_every": args.query_every} if args.query_every else {}
     scene = load_scene(args.scene, format=args.format, **options)
     if args.init_points is not None:
@@ -77,6 +79,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from ..localize import VARIANTS
     from ..data import load_scene
 
+    if args.out is not None:
+        check_writable(args.out, "report")
     scene = load_scene(args.scene, format=args.format)
     loc = _localizer(args.map, args.device)
     variants = VARIANTS if args.variant == "all" else (args.variant,)
@@ -112,7 +116,10 @@ def _query_inputs(args: argparse.Namespace):
 def cmd_localize(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
-
+    out = Path(args.out)
+    fail_path = out.with_name(out.stem + ".unlocalized.txt")
+    check_writable(out, "poses file")  # a run over 1000 images must not fail at its end
+    check_writable(fail_path, "list of unlocalized queries")
     items = _query_inputs(args)
     loc = _localizer(args.map, args.device)
     lines, failed = [], []
@@ -128,9 +135,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
             lines.append(res.pose_line())
         else:
             failed.append((name, res.reason))
-    out = Path(args.out)
     atomic_write_text(out, "".join(f"{ln}\n" for ln in lines))
-    fail_path = out.with_name(out.stem + ".unlocalized.txt")
     if failed:
         atomic_write_text(fail_path, "# queries that were NOT localized: name reason\n"
                              + "".join(f"{n} {r}\n" for n, r in failed))
@@ -142,14 +147,31 @@ def cmd_localize(args: argparse.Namespace) -> int:
 
 
 def cmd_sfm(args: argparse.Namespace) -> int:
-    from ..sfm.pipeline import sfm_command
+    """``gsplatloc sfm INPUT --out SCENE [--fps F] [--query-every K] [--matcher M] [--max-side PX]``."""
+    from ..errors import SceneError
+    from ..sfm.pipeline import run_sfm
 
-    return sfm_command(args)
+    src = Path(args.input)
+    if not src.exists():
+        raise SceneError(f"{src}: no such folder or video")
+    report = run_sfm(
+        src, args.out,
+        query_every=getattr(args, "query_every", None),
+        matcher=getattr(args, "matcher", "auto") or "auto",
+        max_side=getattr(args, "max_side", None),
+        fps=float(getattr(args, "fps", 2.0) or 2.0),
+        progress=True,
+    )
+    if report.unregistered:
+        print(f"warning: {len(report.unregistered)} of {report.num_images} images did not register "
+              f"(listed in {Path(args.out) / 'scene.json'} under sfm.unregistered)")
+    return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
+    check_writable(Path(args.out) / "REPORT.json", "demo folder")
     run_demo(args.out, scene_path=args.scene, iterations=args.iterations, max_side=args.max_side,
              device=args.device, seed=args.seed)
     return 0

@@ -55,17 +55,12 @@ reused and only the query split, re-triangulation and writing run again.
 """
 from __future__ import annotations
 
-import argparse
-import contextlib
-import dataclasses
 import json
-import math
-import re
 import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Literal, Optional, Sequence, get_args
 
 import cv2
 import numpy as np
@@ -74,151 +69,45 @@ from ..errors import SceneError
 from ..geometry import orthonormalize
 from ..data.scene import Frame
 from ..data.imageio import image_header
+from ..data.readers.common import UNDISTORT_MODES, UndistortMode, check_choice, reconstruction_points
 from ..data.writer import write_canonical_scene
 from ..util import to_jsonable, write_json
+from .align import aligned_pose_errors, similarity_align
+from .pairs import (IMAGE_EXTENSIONS, MATCHERS, SEQUENTIAL_MIN_IMAGES, Matcher, choose_matcher,
+                    is_numbered_sequence, list_images, sequential_pairs)
+from .reconstruct import MIN_IMAGES, listed, mapping_only_points, reconstruct
+from .report import SfmReport
 
 SFM_VERSION = 1
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
-MIN_IMAGES = 3
-SEQUENTIAL_MIN_IMAGES = 40
-MATCHERS = ("auto", "exhaustive", "sequential")
-CAMERA_MODES = ("auto", "single", "per_image")
+CameraMode = Literal["auto", "single", "per_image"]
+CAMERA_MODES: tuple[str, ...] = get_args(CameraMode)
 
 __all__ = [
-    "SfmReport", "run_sfm", "sfm_command", "list_images", "is_numbered_sequence", "choose_matcher",
-    "sequential_pairs", "similarity_align", "aligned_pose_errors", "IMAGE_EXTENSIONS",
+    "SfmReport", "run_sfm", "list_images", "is_numbered_sequence", "choose_matcher", "sequential_pairs",
+    "similarity_align", "aligned_pose_errors", "IMAGE_EXTENSIONS", "MATCHERS", "Matcher", "CAMERA_MODES",
+    "CameraMode", "MIN_IMAGES", "SEQUENTIAL_MIN_IMAGES", "default_work_dir", "file_stamp",
 ]
 
 
-# --------------------------------------------------------------------------- report
+class _Say:
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+
+    def __call__(self, msg: str) -> None:
+        if self.enabled:
+            print(f"sfm: {msg}", flush=True)
 
 
-@dataclass
-class SfmReport:
-    """What :func:`run_sfm` did. Times in seconds, reprojection error in pixels."""
-
-    out: Path
-    num_images: int  # images given to SfM (after unreadable ones were left out)
-    num_registered: int  # images in the kept model (= mapping + queries)
-    unregistered: list[str]  # images not in the kept model (in a smaller model, or none)
-    num_points: int  # points3D of the scene (from mapping images only when there are queries)
-    num_points_sfm: int  # points of the SfM model (all registered images)
-    mean_reprojection_error: float  # of the SfM model, px
-    time_s: float  # the whole run
-    matcher: str  # "exhaustive" or "sequential"
-    matcher_reason: str
-    num_models: int  # models pycolmap made (the largest is kept)
-    queries: list[str] = field(default_factory=list)
-    unreadable: list[str] = field(default_factory=list)
-    cameras: list[dict] = field(default_factory=list)  # SfM cameras (model, size, params, images)
-    stage_times: dict = field(default_factory=dict)
-    num_pairs: int = 0  # image pairs matched
-    num_verified_pairs: int = 0  # pairs with a verified two-view geometry
-    reused: bool = False  # steps 2-4 came from the work folder
-    frames_from_video: int = 0
-    skipped_blurry: list[int] = field(default_factory=list)  # video frame indices skipped as blurry
-
-    @property
-    def num_mapping(self) -> int:
-        return self.num_registered - len(self.queries)
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["out"] = str(self.out)
-        d["num_mapping"] = self.num_mapping
-        return to_jsonable(d)
-
-    def summary(self) -> str:
-        return (f"sfm: {self.num_registered}/{self.num_images} images registered "
-                f"({self.num_mapping} mapping, {len(self.queries)} query), {self.num_points} points "
-                f"({self.num_points_sfm} in the SfM model), reprojection error "
-                f"{self.mean_reprojection_error:.3f} px, {self.matcher} matching, {self.time_s:.1f} s -> {self.out}")
+def default_work_dir(out: Path) -> Path:
+    """``<out>/../.<out name>.sfm-work``: the work folder when none is given."""
+    out = Path(out)
+    return out.parent / f".{out.name}.sfm-work"
 
 
-# --------------------------------------------------------------------------- images / matcher choice
-
-
-def list_images(folder: Path) -> list[str]:
-    """Names of the image files directly in ``folder`` (hidden files ignored), sorted."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise SceneError(f"{folder}: no such folder of images")
-    return sorted(p.name for p in folder.iterdir()
-                  if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS)
-
-
-_NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")
-
-
-def _natural_key(name: str):
-    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
-
-
-def is_numbered_sequence(names: Sequence[str]) -> bool:
-    """True when the names are frames of one numbered sequence: (almost) all share a
-    prefix and suffix around a number (``IMG_0012.jpg``, ``frame_000120.jpg``), the
-    numbers are distinct, and the gaps between consecutive numbers are regular (the
-    median gap holds for at least 80 % of them)."""
-    if len(names) < 3:
-        return False
-    parts = [_NUMBERED.match(Path(n).stem) for n in names]
-    if any(p is None for p in parts):
-        return False
-    pattern = {}
-    for p in parts:
-        pattern[(p.group(1), p.group(3))] = pattern.get((p.group(1), p.group(3)), 0) + 1
-    if max(pattern.values()) < 0.9 * len(names):
-        return False
-    nums = np.array(sorted(int(p.group(2)) for p in parts))
-    gaps = np.diff(nums)
-    if np.any(gaps == 0):
-        return False
-    med = np.median(gaps)
-    return bool(np.mean(gaps <= 2 * med) >= 0.8)
-
-
-def choose_matcher(names: Sequence[str], matcher: str = "auto", from_video: bool = False) -> tuple[str, str]:
-    """(``exhaustive`` | ``sequential``, reason) for ``names`` (see the module docstring)."""
-    if matcher not in MATCHERS:
-        raise SceneError(f"unknown matcher {matcher!r} (choose from {', '.join(MATCHERS)})")
-    n = len(names)
-    if matcher != "auto":
-        return matcher, "requested"
-    if n <= SEQUENTIAL_MIN_IMAGES:
-        return "exhaustive", f"{n} images <= {SEQUENTIAL_MIN_IMAGES}"
-    if from_video:
-        return "sequential", f"{n} video frames"
-    if is_numbered_sequence(names):
-        return "sequential", f"{n} images named as a numbered sequence"
-    return "exhaustive", f"{n} unordered images ({n * (n - 1) // 2} pairs)"
-
-
-def sequential_pairs(names: Sequence[str], overlap: int = 10, quadratic: bool = True,
-                     loop_keyframes: int = 30) -> list[tuple[str, str]]:
-    """Image pairs for sequential matching of ``names`` in sequence order.
-
-    Each image with its ``overlap`` successors, with i + 2^k (k >= log2(overlap)) when
-    ``quadratic``, plus every pair among ``loop_keyframes`` evenly spaced key frames
-    (loop closure without a vocabulary tree). Unique pairs, each (earlier, later).
-    """
-    order = sorted(names, key=_natural_key)
-    n = len(order)
-    pairs: set[tuple[int, int]] = set()
-    for i in range(n):
-        for j in range(i + 1, min(n, i + 1 + overlap)):
-            pairs.add((i, j))
-        if quadratic:
-            k = 1
-            while i + k < n:
-                if k > overlap:
-                    pairs.add((i, i + k))
-                k *= 2
-    if loop_keyframes and n > 2:
-        kf = np.unique(np.linspace(0, n - 1, min(n, loop_keyframes)).round().astype(int))
-        for a in range(len(kf)):
-            for b in range(a + 1, len(kf)):
-                pairs.add((int(kf[a]), int(kf[b])))
-    return [(order[i], order[j]) for i, j in sorted(pairs)]
+def file_stamp(path: Path) -> list:
+    """[name, size, mtime_ns] of a file: what the caches compare."""
+    st = path.stat()
+    return [path.name, int(st.st_size), int(st.st_mtime_ns)]
 
 
 def _image_info(path: Path) -> Optional[tuple[int, int, tuple]]:
@@ -240,124 +129,62 @@ def _image_info(path: Path) -> Optional[tuple[int, int, tuple]]:
         return None
 
 
-# --------------------------------------------------------------------------- similarity alignment
-
-
-def similarity_align(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity (Umeyama): (s, R [3,3], t [3]) with dst ~ s R src + t.
-
-    src, dst: [N,3] corresponding points, N >= 3 and not all collinear.
-    """
-    src = np.asarray(src, np.float64).reshape(-1, 3)
-    dst = np.asarray(dst, np.float64).reshape(-1, 3)
-    if len(src) != len(dst) or len(src) < 3:
-        raise ValueError(f"similarity_align: need >= 3 point pairs, got {len(src)} and {len(dst)}")
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src - ms, dst - md
-    cov = b.T @ a / len(src)
-    U, S, Vt = np.linalg.svd(cov)
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    var = (a ** 2).sum() / len(src)
-    if var <= 0:
-        raise ValueError("similarity_align: the source points coincide")
-    s = float(np.trace(np.diag(S) @ D) / var)
-    t = md - s * R @ ms
-    return s, R, t
-
-
-def aligned_pose_errors(est: dict, ref: dict) -> dict:
-    """Pose accuracy of ``est`` against ``ref`` after a similarity alignment (the 7-DoF
-    gauge of SfM). Both map an image name to a world-to-camera (R [3,3], t [3]); the
-    names they share are compared (at least 3).
-
-    The gauge rotation is the chordal mean of R_ref^T R_est over the cameras (well
-    conditioned with any camera path), then scale and translation are the least-squares
-    fit of the camera centres under that rotation. (An Umeyama fit of the centres alone
-    is ill-conditioned when the centres are close to a line or a flat arc, e.g. a
-    walk-through: its rotation then absorbs centre noise and every camera shows the same
-    spurious rotation error.)
-
-    Returns {"names", "center_error" [N] (in ``ref`` units), "rotation_deg" [N],
-    "scale", "scene_size" (largest distance between ``ref`` centres),
-    "median_center_error", "median_center_error_pct" (% of scene_size),
-    "median_rotation_deg", "max_center_error", "max_rotation_deg"}.
-    """
-    names = sorted(set(est) & set(ref))
-    if len(names) < 3:
-        raise ValueError(f"aligned_pose_errors: {len(names)} common images, need >= 3")
-    Re = np.array([np.asarray(est[n][0], np.float64) for n in names])
-    Rr = np.array([np.asarray(ref[n][0], np.float64) for n in names])
-    ce = np.array([-Re[i].T @ np.asarray(est[n][1], np.float64) for i, n in enumerate(names)])
-    cr = np.array([-Rr[i].T @ np.asarray(ref[n][1], np.float64) for i, n in enumerate(names)])
-    # gauge rotation: X_ref = s Ra X_est + ta  =>  R_ref = R_est Ra^T  =>  Ra = R_ref^T R_est
-    U, _, Vt = np.linalg.svd(np.einsum("nji,njk->ik", Rr, Re))
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    Ra = U @ D @ Vt
-    a, b = ce - ce.mean(0), cr - cr.mean(0)
-    denom = float((a ** 2).sum())
-    s = float(np.einsum("ni,ni->", a @ Ra.T, b) / denom) if denom > 0 else 1.0
-    ta = cr.mean(0) - s * Ra @ ce.mean(0)
-    aligned = s * ce @ Ra.T + ta
-    cerr = np.linalg.norm(aligned - cr, axis=1)
-    rerr = []
-    for i in range(len(names)):
-        D_ = Re[i] @ Ra.T @ Rr[i].T
-        w = np.array([D_[2, 1] - D_[1, 2], D_[0, 2] - D_[2, 0], D_[1, 0] - D_[0, 1]])
-        rerr.append(math.degrees(math.atan2(0.5 * np.linalg.norm(w), 0.5 * (np.trace(D_) - 1.0))))  # exact near 0
-    rerr = np.array(rerr)
-    size = float(max(np.linalg.norm(cr[:, None] - cr[None], axis=2).max(), 1e-12))
-    return {
-        "names": names, "center_error": cerr, "rotation_deg": rerr, "scale": s, "scene_size": size,
-        "median_center_error": float(np.median(cerr)), "median_center_error_pct": float(100 * np.median(cerr) / size),
-        "median_rotation_deg": float(np.median(rerr)), "max_center_error": float(cerr.max()),
-        "max_rotation_deg": float(rerr.max()),
-    }
-
-
 # --------------------------------------------------------------------------- the pipeline
 
 
-class _Say:
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
+@dataclass
+class _Job:
+    """One :func:`run_sfm` call: its arguments, the work folder and what the stages share."""
 
-    def __call__(self, msg: str) -> None:
-        if self.enabled:
-            print(f"sfm: {msg}", flush=True)
+    pycolmap: object
+    src: Path
+    out: Path
+    work: Path
+    say: _Say
+    query_every: Optional[int]
+    queries: Optional[Sequence[str]]
+    matcher: str
+    max_side: Optional[int]
+    progress: bool
+    fps: float
+    blur_threshold: float
+    max_features: int
+    camera_model: str
+    camera_mode: str
+    overlap: int
+    loop_keyframes: int
+    num_threads: int
+    seed: int
+    undistort: str
+    overwrite: bool
+    name: Optional[str]
+    t_start: float = field(default_factory=time.time)
+    stage: dict = field(default_factory=dict)  # stage name -> seconds
+
+    @property
+    def db_path(self) -> Path:
+        return self.work / "database.db"
+
+    @property
+    def model_path(self) -> Path:
+        return self.work / "model"
 
 
-@contextlib.contextmanager
-def _quiet_colmap(level: int = 3):
-    """Silence COLMAP's glog while SfM runs (thousands of INFO lines; every failure becomes a SceneError here)."""
-    import pycolmap
+@dataclass
+class _Images:
+    """The images SfM runs on: ``folder`` (the input, or the frames cut from a video)."""
 
-    old = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = level
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = old
-
-
-def default_work_dir(out: Path) -> Path:
-    out = Path(out)
-    return out.parent / f".{out.name}.sfm-work"
-
-
-def file_stamp(path: Path) -> list:
-    st = path.stat()
-    return [path.name, int(st.st_size), int(st.st_mtime_ns)]
+    folder: Path
+    from_video: bool = False
+    frames_from_video: int = 0
+    skipped_blurry: list[int] = field(default_factory=list)
 
 
 def run_sfm(
     images_dir,
     out,
     query_every: Optional[int] = None,
-    matcher: str = "auto",
+    matcher: Matcher = "auto",
     max_side: Optional[int] = None,
     progress: bool = True,
     *,
@@ -366,12 +193,12 @@ def run_sfm(
     blur_threshold: float = 0.5,
     max_features: int = 8192,
     camera_model: str = "SIMPLE_RADIAL",
-    camera_mode: str = "auto",
+    camera_mode: CameraMode = "auto",
     overlap: int = 10,
     loop_keyframes: int = 30,
     num_threads: int = -1,
     seed: int = 0,
-    undistort: str = "crop",
+    undistort: UndistortMode = "crop",
     work_dir=None,
     keep_work: bool = False,
     overwrite: bool = False,
@@ -386,224 +213,268 @@ def run_sfm(
         names them instead (names not registered are reported and ignored).
     matcher: "auto", "exhaustive" or "sequential" (see the module docstring).
     max_side: resize the images so the longer side is at most this before SfM.
-    camera_mode: "auto" (one camera per (size, EXIF camera) group), "single" or
-        "per_image".
+    camera_mode: "auto" (one camera per (size, EXIF camera) group), "single" or "per_image".
+    undistort: "crop" or "keep" (:func:`~gsplatloc.data.scene.undistorted_camera`).
     work_dir: database and raw model (default ``<out>/../.<out name>.sfm-work``), reused
         when it holds a model of the same images and options.
     Returns an :class:`SfmReport`; the same report is in ``out/scene.json["sfm"]``.
     """
     import pycolmap
 
-    t_start = time.time()
-    say = _Say(progress)
-    src = Path(images_dir)
-    out = Path(out)
+    src, out = Path(images_dir), Path(out)
+    _check_arguments(src, out, overwrite, query_every, max_side, matcher, camera_mode, undistort)
+    work = Path(work_dir) if work_dir is not None else default_work_dir(out)
+    created = not work.exists()
+    work.mkdir(parents=True, exist_ok=True)
+    job = _Job(pycolmap, src, out, work, _Say(progress), query_every=query_every, queries=queries, matcher=matcher,
+               max_side=max_side, progress=progress, fps=fps, blur_threshold=blur_threshold,
+               max_features=max_features, camera_model=camera_model, camera_mode=camera_mode, overlap=overlap,
+               loop_keyframes=loop_keyframes, num_threads=num_threads, seed=seed, undistort=undistort,
+               overwrite=overwrite, name=name)
+    ok = False
+    try:
+        report = _run(job)
+        ok = True
+        return report
+    finally:
+        if not keep_work and (ok or work_dir is None):
+            _clean_work(work, created)
+
+
+def _check_arguments(src: Path, out: Path, overwrite: bool, query_every, max_side, matcher: str, camera_mode: str,
+                     undistort: str) -> None:
+    """One-line SceneError for an argument :func:`run_sfm` cannot use."""
     if out.exists() and not overwrite:
         raise SceneError(f"{out}: already exists (choose another --out or remove it)")
     if query_every is not None and (isinstance(query_every, bool) or int(query_every) < 1):
         raise SceneError(f"--query-every must be a positive integer, got {query_every!r}")
     if max_side is not None and int(max_side) < 16:
         raise SceneError(f"--max-side must be at least 16 pixels, got {max_side}")
-    if camera_mode not in CAMERA_MODES:
-        raise SceneError(f"unknown camera_mode {camera_mode!r} (choose from {', '.join(CAMERA_MODES)})")
-    if matcher not in MATCHERS:
-        raise SceneError(f"unknown matcher {matcher!r} (choose from {', '.join(MATCHERS)})")
+    check_choice("camera_mode", camera_mode, CAMERA_MODES)
+    check_choice("matcher", matcher, MATCHERS)
+    check_choice("undistort", undistort, UNDISTORT_MODES)
     if not src.exists():
         raise SceneError(f"{src}: no such folder or video")
-    work = Path(work_dir) if work_dir is not None else default_work_dir(out)
-    created = not work.exists()
-    work.mkdir(parents=True, exist_ok=True)
-    stage: dict[str, float] = {}
-    ok = False
-    try:
-        # ---- 1. images
-        from_video = src.is_file()
-        frames_from_video = 0
-        skipped_blurry: list[int] = []
-        if from_video:
-            from .video import extract_frames, is_video
 
-            if not is_video(src):
-                raise SceneError(f"{src}: not a folder of images or a video file "
-                                 f"(video extensions: .mp4 .mov .avi .mkv ...)")
-            t = time.time()
-            vkey = {"video": file_stamp(src), "fps": fps, "blur_threshold": blur_threshold}
-            frames_dir = work / "frames"
-            vkey_path = work / "frames_key.json"
-            if frames_dir.is_dir() and vkey_path.is_file() and json.loads(vkey_path.read_text()) == vkey:
-                say(f"video: reusing {len(list_images(frames_dir))} extracted frames in {frames_dir}")
-            else:
-                shutil.rmtree(frames_dir, ignore_errors=True)
-                vkey_path.unlink(missing_ok=True)
-                extract_frames(src, frames_dir, fps=fps, blur_threshold=blur_threshold, progress=progress)
-                write_json(vkey, vkey_path, indent=None)
-            stage["frames"] = time.time() - t
-            img_dir = frames_dir
-            frames_from_video = len(list_images(frames_dir))
-            skipped_blurry = _read_skipped(frames_dir / "skipped_frames.txt")
-        else:
-            img_dir = src
-        names = list_images(img_dir)
-        if len(names) < MIN_IMAGES:
-            raise SceneError(f"{src}: {len(names)} image(s); structure from motion needs at least "
-                             f"{MIN_IMAGES} overlapping photos")
-        infos = {n: _image_info(img_dir / n) for n in names}
-        unreadable = [n for n in names if infos[n] is None]
-        names = [n for n in names if infos[n] is not None]
-        if unreadable:
-            say(f"{len(unreadable)} unreadable image(s) left out: {', '.join(unreadable[:10])}"
-                + (" ..." if len(unreadable) > 10 else ""))
-        if len(names) < MIN_IMAGES:
-            raise SceneError(f"{src}: {len(names)} readable image(s); structure from motion needs at least "
-                             f"{MIN_IMAGES} overlapping photos")
-        kind, reason = choose_matcher(names, matcher, from_video)
 
-        options = {"max_side": max_side, "max_features": int(max_features), "camera_model": camera_model,
-                   "camera_mode": camera_mode, "matcher": kind, "overlap": int(overlap),
-                   "loop_keyframes": int(loop_keyframes), "seed": int(seed)}
-        key = {"version": SFM_VERSION, "pycolmap": pycolmap.__version__, "options": options,
-               "images": [file_stamp(img_dir / n) for n in names]}
-        key_path = work / "sfm_key.json"
-        model_path = work / "model"
-        db_path = work / "database.db"
-        reused = (key_path.is_file() and model_path.is_dir() and db_path.is_file()
-                  and _read_json(key_path) == key)
-
-        # images SfM reads: the originals, or resized copies
-        sfm_dir = img_dir
-        if max_side and any(max(infos[n][:2]) > max_side for n in names):
-            sfm_dir = work / "images"
-            if not reused or not sfm_dir.is_dir():
-                t = time.time()
-                shutil.rmtree(sfm_dir, ignore_errors=True)
-                sfm_dir.mkdir(parents=True)
-                for n in names:
-                    _resize_copy(img_dir / n, sfm_dir / n, int(max_side))
-                stage["resize"] = time.time() - t
-
-        groups = _camera_groups(names, infos, camera_mode)
-        sizes = sorted({infos[n][:2] for n in names})
-        say(f"{len(names)} images in {img_dir} ({', '.join(f'{w}x{h}' for w, h in sizes[:4])}"
-            f"{' ...' if len(sizes) > 4 else ''}; {len(groups)} camera(s) {camera_model}), "
+def _run(job: _Job) -> SfmReport:
+    """Steps 1-7 of the module docstring, in the prepared work folder."""
+    images = _input_images(job)
+    names, infos, unreadable = _readable_images(job, images.folder)
+    kind, reason = choose_matcher(names, job.matcher, images.from_video)
+    options = {"max_side": job.max_side, "max_features": int(job.max_features), "camera_model": job.camera_model,
+               "camera_mode": job.camera_mode, "matcher": kind, "overlap": int(job.overlap),
+               "loop_keyframes": int(job.loop_keyframes), "seed": int(job.seed)}
+    key = {"version": SFM_VERSION, "pycolmap": job.pycolmap.__version__, "options": options,
+           "images": [file_stamp(images.folder / n) for n in names]}
+    reused = (job.model_path.is_dir() and job.db_path.is_file() and _read_json(job.work / "sfm_key.json") == key)
+    sfm_dir = _sfm_images(job, images.folder, names, infos, reused)
+    groups = _camera_groups(names, infos, job.camera_mode)
+    sizes = sorted({infos[n][:2] for n in names})
+    job.say(f"{len(names)} images in {images.folder} ({', '.join(f'{w}x{h}' for w, h in sizes[:4])}"
+            f"{' ...' if len(sizes) > 4 else ''}; {len(groups)} camera(s) {job.camera_model}), "
             f"{kind} matching ({reason})")
+    rec, meta = _sfm_model(job, reused, key, sfm_dir, names, groups, kind, options)
+    reg_ids, qset, unregistered = _query_split(job, rec, names)
+    mean_err = float(rec.compute_mean_reprojection_error())
+    points, colors = _scene_points(job, rec, qset, sfm_dir, options, len(reg_ids))
+    if unregistered:
+        job.say(f"{len(unregistered)} image(s) not registered (listed in scene.json): {listed(unregistered, 20)}")
+    t = time.time()
+    mapping, query_frames, cam_report = _scene_frames(rec, reg_ids, qset, sfm_dir, job.undistort)
+    report = SfmReport(
+        out=job.out, num_images=len(names), num_registered=len(reg_ids), unregistered=unregistered,
+        num_points=len(points), num_points_sfm=int(rec.num_points3D()), mean_reprojection_error=mean_err,
+        time_s=0.0, matcher=kind, matcher_reason=reason, num_models=int(meta.get("num_models", 1)),
+        queries=sorted(qset), unreadable=unreadable, cameras=cam_report, stage_times=job.stage,
+        num_pairs=int(meta.get("num_pairs", 0)), num_verified_pairs=int(meta.get("num_verified_pairs", 0)),
+        reused=bool(reused), frames_from_video=images.frames_from_video, skipped_blurry=images.skipped_blurry,
+    )
+    _write_scene(job, report, images, mapping, query_frames, points, colors, options, key, bool(qset), t)
+    return report
 
-        if reused:
-            say(f"reusing the SfM model in {work} (same images and options)")
-            meta = _read_json(work / "sfm_info.json") or {}
-            stage.update({k: 0.0 for k in ("features", "matching", "mapping")})
-            rec = pycolmap.Reconstruction(str(model_path))
-        else:
-            for p in (key_path, work / "sfm_info.json"):
-                p.unlink(missing_ok=True)
-            shutil.rmtree(model_path, ignore_errors=True)
-            db_path.unlink(missing_ok=True)
-            rec, meta = _reconstruct(pycolmap, sfm_dir, names, groups, db_path, work, kind, options,
-                                     num_threads, say, stage)
-            model_path.mkdir(parents=True, exist_ok=True)
-            rec.write_binary(str(model_path))
-            write_json(meta, work / "sfm_info.json", indent=None)
-            write_json(key, key_path, indent=None)
 
-        # ---- 5. queries and mapping-only points
-        reg_ids = sorted(rec.reg_image_ids())
-        reg_names = sorted(rec.image(i).name for i in reg_ids)
-        reg_set = set(reg_names)
-        unregistered = [n for n in names if n not in reg_set]
-        if queries is not None:
-            wanted = [str(q) for q in queries]
-            missing = [q for q in wanted if q not in reg_set]
-            if missing:
-                say(f"{len(missing)} listed query image(s) not registered, ignored: {', '.join(missing[:10])}")
-            qset = set(wanted) & reg_set
-        elif query_every:
-            qset = set(reg_names[::int(query_every)])
-        else:
-            qset = set()
-        if len(reg_names) - len(qset) < 2:
-            raise SceneError(f"{src}: {len(reg_names) - len(qset)} mapping image(s) left after holding out "
-                             f"{len(qset)} queries from {len(reg_names)} registered images")
-        mean_err = float(rec.compute_mean_reprojection_error())
+def _input_images(job: _Job) -> _Images:
+    """Step 1: the image folder, or for a video the sharp frames cut from it (reused from
+    ``work/frames`` when extracted from the same video with the same options)."""
+    src = job.src
+    if not src.is_file():
+        return _Images(src)
+    from .video import extract_frames, is_video
+
+    if not is_video(src):
+        raise SceneError(f"{src}: not a folder of images or a video file "
+                         f"(video extensions: .mp4 .mov .avi .mkv ...)")
+    t = time.time()
+    vkey = {"video": file_stamp(src), "fps": job.fps, "blur_threshold": job.blur_threshold}
+    frames_dir = job.work / "frames"
+    vkey_path = job.work / "frames_key.json"
+    if frames_dir.is_dir() and vkey_path.is_file() and _read_json(vkey_path) == vkey:
+        job.say(f"video: reusing {len(list_images(frames_dir))} extracted frames in {frames_dir}")
+    else:
+        shutil.rmtree(frames_dir, ignore_errors=True)
+        vkey_path.unlink(missing_ok=True)
+        extract_frames(src, frames_dir, fps=job.fps, blur_threshold=job.blur_threshold, progress=job.progress)
+        write_json(vkey, vkey_path, indent=None)
+    job.stage["frames"] = time.time() - t
+    return _Images(frames_dir, True, len(list_images(frames_dir)), _read_skipped(frames_dir / "skipped_frames.txt"))
+
+
+def _readable_images(job: _Job, img_dir: Path) -> tuple[list[str], dict, list[str]]:
+    """(readable image names, name -> (width, height, EXIF camera), unreadable names);
+    fewer than MIN_IMAGES images (readable or not) is a SceneError."""
+    names = list_images(img_dir)
+    if len(names) < MIN_IMAGES:
+        raise SceneError(f"{job.src}: {len(names)} image(s); structure from motion needs at least "
+                         f"{MIN_IMAGES} overlapping photos")
+    infos = {n: _image_info(img_dir / n) for n in names}
+    unreadable = [n for n in names if infos[n] is None]
+    names = [n for n in names if infos[n] is not None]
+    if unreadable:
+        job.say(f"{len(unreadable)} unreadable image(s) left out: {listed(unreadable)}")
+    if len(names) < MIN_IMAGES:
+        raise SceneError(f"{job.src}: {len(names)} readable image(s); structure from motion needs at least "
+                         f"{MIN_IMAGES} overlapping photos")
+    return names, infos, unreadable
+
+
+def _sfm_images(job: _Job, img_dir: Path, names: list[str], infos: dict, reused: bool) -> Path:
+    """The folder SfM reads: ``img_dir``, or ``work/images`` with copies resized to
+    ``max_side`` when an image is larger (made again unless the model is reused)."""
+    max_side = job.max_side
+    if not (max_side and any(max(infos[n][:2]) > max_side for n in names)):
+        return img_dir
+    sfm_dir = job.work / "images"
+    if not reused or not sfm_dir.is_dir():
         t = time.time()
-        if qset:
-            tri = _mapping_only_points(pycolmap, rec, qset, db_path, sfm_dir, work, options, num_threads)
-            say(f"queries: {len(qset)} of {len(reg_names)} registered images"
-                + (f" (every {query_every}-th)" if queries is None else " (listed)")
-                + f"; points3D re-triangulated from the {len(reg_names) - len(qset)} mapping images: "
-                f"{tri.num_points3D()} points (SfM model: {rec.num_points3D()}), {time.time() - t:.1f} s")
-            point_rec = tri
-        else:
-            point_rec = rec
-        stage["queries"] = time.time() - t
-        pids = sorted(point_rec.points3D)
-        points = np.array([point_rec.points3D[i].xyz for i in pids], np.float64).reshape(-1, 3)
-        colors = np.array([point_rec.points3D[i].color for i in pids], np.uint8).reshape(-1, 3)
-        if unregistered:
-            say(f"{len(unregistered)} image(s) not registered (listed in scene.json): "
-                f"{', '.join(unregistered[:20])}{' ...' if len(unregistered) > 20 else ''}")
+        shutil.rmtree(sfm_dir, ignore_errors=True)
+        sfm_dir.mkdir(parents=True)
+        for n in names:
+            _resize_copy(img_dir / n, sfm_dir / n, int(max_side))
+        job.stage["resize"] = time.time() - t
+    return sfm_dir
 
-        # ---- 6./7. frames (undistorted at write) and the canonical scene
-        t = time.time()
-        from ..data.readers.colmap import camera_to_pinhole
 
-        cams = {}
-        cam_report = []
-        for cid, c in rec.cameras.items():
-            cams[cid] = camera_to_pinhole(c.model.name, c.width, c.height, c.params, undistort,
-                                          where=f"SfM camera {cid}")
-            native, dist = cams[cid]
-            cam_report.append({"camera_id": int(cid), "model": c.model.name, "width": int(c.width),
-                               "height": int(c.height), "params": [float(v) for v in c.params],
-                               "pinhole": [native.fx, native.fy, native.cx, native.cy],
-                               "images": sum(1 for i in reg_ids if rec.image(i).camera_id == cid)})
-        mapping, query_frames = [], []
-        for i in reg_ids:
-            im = rec.image(i)
-            pose = im.cam_from_world()
-            native, dist = cams[im.camera_id]
-            fr = Frame(name=im.name, image_path=sfm_dir / im.name, camera=native,
-                       R=orthonormalize(np.asarray(pose.rotation.matrix(), np.float64)),
-                       t=np.asarray(pose.translation, np.float64), native=native, distortion=dist)
-            (query_frames if im.name in qset else mapping).append(fr)
-        mapping.sort(key=lambda f: f.name)
-        query_frames.sort(key=lambda f: f.name)
+def _sfm_model(job: _Job, reused: bool, key: dict, sfm_dir: Path, names, groups, kind: str, options: dict):
+    """Steps 2-4 -> (Reconstruction, info dict): read back from the work folder when
+    ``reused``, else run and stored there with ``sfm_key.json``."""
+    pycolmap, work = job.pycolmap, job.work
+    if reused:
+        job.say(f"reusing the SfM model in {work} (same images and options)")
+        job.stage.update({k: 0.0 for k in ("features", "matching", "mapping")})
+        return pycolmap.Reconstruction(str(job.model_path)), _read_json(work / "sfm_info.json") or {}
+    for p in (work / "sfm_key.json", work / "sfm_info.json"):
+        p.unlink(missing_ok=True)
+    shutil.rmtree(job.model_path, ignore_errors=True)
+    job.db_path.unlink(missing_ok=True)
+    rec, meta = reconstruct(pycolmap, sfm_dir, names, groups, job.db_path, work, kind, options,
+                            job.num_threads, job.say, job.stage)
+    job.model_path.mkdir(parents=True, exist_ok=True)
+    rec.write_binary(str(job.model_path))
+    write_json(meta, work / "sfm_info.json", indent=None)
+    write_json(key, work / "sfm_key.json", indent=None)
+    return rec, meta
 
-        report = SfmReport(
-            out=out, num_images=len(names), num_registered=len(reg_names), unregistered=unregistered,
-            num_points=len(points), num_points_sfm=int(rec.num_points3D()), mean_reprojection_error=mean_err,
-            time_s=0.0, matcher=kind, matcher_reason=reason, num_models=int(meta.get("num_models", 1)),
-            queries=sorted(qset), unreadable=unreadable, cameras=cam_report, stage_times=stage,
-            num_pairs=int(meta.get("num_pairs", 0)), num_verified_pairs=int(meta.get("num_verified_pairs", 0)),
-            reused=bool(reused), frames_from_video=frames_from_video, skipped_blurry=skipped_blurry,
-        )
-        scene_meta = {
-            "name": name or (src.stem if from_video else src.resolve().name),
-            "units": "sfm",
-            "source": str(src.resolve()),
-            "sfm": {
-                **report.to_dict(),
-                "tool": f"pycolmap {pycolmap.__version__} (SIFT, incremental mapping)",
-                "options": options,
-                "points3D": ("re-triangulated from mapping images only (query frames de-registered, poses fixed)"
-                             if qset else "the SfM model's points (no queries)"),
-                "undistortion": f"{undistort}: {camera_model} -> PINHOLE, same image size",
-                "query_every": query_every,
-                "cache_key": key,
-            },
-        }
-        scene_meta["sfm"].pop("out", None)
-        write_canonical_scene(out, mapping, query_frames, points, colors, meta=scene_meta, overwrite=overwrite)
-        stage["write"] = time.time() - t
-        report.time_s = time.time() - t_start
-        # the final times also go into scene.json
-        _patch_scene_json(out, {"time_s": report.time_s, "stage_times": stage})
-        say(f"scene: {len(mapping)} mapping + {len(query_frames)} query images (PINHOLE, undistorted), "
-            f"{len(points)} points -> {out}, {stage['write']:.1f} s")
-        say(report.summary()[len("sfm: "):])
-        ok = True
-        return report
-    finally:
-        if not keep_work and (ok or work_dir is None):
-            _clean_work(work, created)
+
+def _query_split(job: _Job, rec, names: list[str]) -> tuple[list[int], set[str], list[str]]:
+    """Step 5's split: (registered image ids sorted, query names, unregistered names);
+    SceneError when fewer than 2 mapping images would remain."""
+    reg_ids = sorted(rec.reg_image_ids())
+    reg_names = sorted(rec.image(i).name for i in reg_ids)
+    reg_set = set(reg_names)
+    unregistered = [n for n in names if n not in reg_set]
+    if job.queries is not None:
+        wanted = [str(q) for q in job.queries]
+        missing = [q for q in wanted if q not in reg_set]
+        if missing:
+            job.say(f"{len(missing)} listed query image(s) not registered, ignored: {', '.join(missing[:10])}")
+        qset = set(wanted) & reg_set
+    elif job.query_every:
+        qset = set(reg_names[::int(job.query_every)])
+    else:
+        qset = set()
+    if len(reg_names) - len(qset) < 2:
+        raise SceneError(f"{job.src}: {len(reg_names) - len(qset)} mapping image(s) left after holding out "
+                         f"{len(qset)} queries from {len(reg_names)} registered images")
+    return reg_ids, qset, unregistered
+
+
+def _scene_points(job: _Job, rec, qset: set[str], sfm_dir: Path, options: dict,
+                  num_registered: int) -> tuple[np.ndarray, np.ndarray]:
+    """Step 5's points: xyz [P,3] float64, rgb [P,3] uint8 of the SfM model, or with
+    queries, re-triangulated from the mapping images only."""
+    t = time.time()
+    point_rec = rec
+    if qset:
+        point_rec = mapping_only_points(job.pycolmap, rec, qset, job.db_path, sfm_dir, job.work, options,
+                                        job.num_threads)
+        job.say(f"queries: {len(qset)} of {num_registered} registered images"
+                + (f" (every {job.query_every}-th)" if job.queries is None else " (listed)")
+                + f"; points3D re-triangulated from the {num_registered - len(qset)} mapping images: "
+                f"{point_rec.num_points3D()} points (SfM model: {rec.num_points3D()}), {time.time() - t:.1f} s")
+    job.stage["queries"] = time.time() - t
+    return reconstruction_points(point_rec)
+
+
+def _scene_frames(rec, reg_ids: list[int], qset: set[str], sfm_dir: Path,
+                  undistort: str) -> tuple[list[Frame], list[Frame], list[dict]]:
+    """Step 6: (mapping frames, query frames, both sorted by name; camera report), each
+    frame with its PINHOLE camera and the Distortion the writer removes."""
+    from ..data.readers.colmap import camera_to_pinhole
+
+    cams, cam_report = {}, []
+    for cid, c in rec.cameras.items():
+        cams[cid] = camera_to_pinhole(c.model.name, c.width, c.height, c.params, undistort,
+                                      where=f"SfM camera {cid}")
+        native = cams[cid][0]
+        cam_report.append({"camera_id": int(cid), "model": c.model.name, "width": int(c.width),
+                           "height": int(c.height), "params": [float(v) for v in c.params],
+                           "pinhole": [native.fx, native.fy, native.cx, native.cy],
+                           "images": sum(1 for i in reg_ids if rec.image(i).camera_id == cid)})
+    mapping, query_frames = [], []
+    for i in reg_ids:
+        im = rec.image(i)
+        pose = im.cam_from_world()
+        native, dist = cams[im.camera_id]
+        fr = Frame(name=im.name, image_path=sfm_dir / im.name, camera=native,
+                   R=orthonormalize(np.asarray(pose.rotation.matrix(), np.float64)),
+                   t=np.asarray(pose.translation, np.float64), native=native, distortion=dist)
+        (query_frames if im.name in qset else mapping).append(fr)
+    mapping.sort(key=lambda f: f.name)
+    query_frames.sort(key=lambda f: f.name)
+    return mapping, query_frames, cam_report
+
+
+def _write_scene(job: _Job, report: SfmReport, images: _Images, mapping, query_frames, points, colors,
+                 options: dict, key: dict, has_queries: bool, t: float) -> None:
+    """Step 7: the canonical scene with the report in ``scene.json["sfm"]`` (final times
+    patched in after writing); ``t``: when step 6 started."""
+    scene_meta = {
+        "name": job.name or (job.src.stem if images.from_video else job.src.resolve().name),
+        "units": "sfm",
+        "source": str(job.src.resolve()),
+        "sfm": {
+            **report.to_dict(),
+            "tool": f"pycolmap {job.pycolmap.__version__} (SIFT, incremental mapping)",
+            "options": options,
+            "points3D": ("re-triangulated from mapping images only (query frames de-registered, poses fixed)"
+                         if has_queries else "the SfM model's points (no queries)"),
+            "undistortion": f"{job.undistort}: {job.camera_model} -> PINHOLE, same image size",
+            "query_every": job.query_every,
+            "cache_key": key,
+        },
+    }
+    scene_meta["sfm"].pop("out", None)
+    write_canonical_scene(job.out, mapping, query_frames, points, colors, meta=scene_meta, overwrite=job.overwrite)
+    job.stage["write"] = time.time() - t
+    report.time_s = time.time() - job.t_start
+    _patch_scene_json(job.out, {"time_s": report.time_s, "stage_times": job.stage})  # final times
+    job.say(f"scene: {len(mapping)} mapping + {len(query_frames)} query images (PINHOLE, undistorted), "
+            f"{len(points)} points -> {job.out}, {job.stage['write']:.1f} s")
+    job.say(report.summary()[len("sfm: "):])
+
+
+# --------------------------------------------------------------------------- work folder and files
 
 
 _WORK_ENTRIES = ("database.db", "model", "sparse", "triangulated", "images", "frames", "pairs.txt",
@@ -624,6 +495,7 @@ def _clean_work(work: Path, created: bool) -> None:
 
 
 def _read_skipped(path: Path) -> list[int]:
+    """Frame indices listed in a video's ``skipped_frames.txt`` ([] when absent)."""
     out = []
     if path.is_file():
         for line in path.read_text().splitlines():
@@ -634,6 +506,7 @@ def _read_skipped(path: Path) -> list[int]:
 
 
 def _read_json(path: Path):
+    """The JSON value in ``path``, None when missing or malformed."""
     try:
         return json.loads(Path(path).read_text())
     except (OSError, ValueError):
@@ -648,6 +521,8 @@ def _patch_scene_json(out: Path, sfm_updates: dict) -> None:
 
 
 def _resize_copy(src: Path, dst: Path, max_side: int) -> None:
+    """``src`` resized so its longer side is at most ``max_side`` (raw pixels, no EXIF
+    rotation, as COLMAP reads them), written to ``dst`` (JPEG quality 95)."""
     img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)  # no EXIF rotation: COLMAP reads raw pixels too
     if img is None:
         raise SceneError(f"{src}: unreadable image")
@@ -661,6 +536,8 @@ def _resize_copy(src: Path, dst: Path, max_side: int) -> None:
 
 
 def _camera_groups(names: list[str], infos: dict, camera_mode: str) -> list[list[str]]:
+    """Image names grouped into SfM cameras: all in one ("single"), one each
+    ("per_image"), or by (width, height, EXIF camera) ("auto")."""
     if camera_mode == "single":
         return [list(names)]
     if camera_mode == "per_image":
@@ -670,142 +547,3 @@ def _camera_groups(names: list[str], infos: dict, camera_mode: str) -> list[list
         w, h, exif = infos[n]
         groups.setdefault((w, h, exif), []).append(n)
     return list(groups.values())
-
-
-def _reconstruct(pycolmap, sfm_dir: Path, names, groups, db_path: Path, work: Path, kind: str, options: dict,
-                 num_threads: int, say, stage: dict):
-    """Features, matching, incremental mapping -> (largest Reconstruction, info dict)."""
-    device = pycolmap.Device.auto
-    with _quiet_colmap():
-        pycolmap.set_random_seed(int(options["seed"]))
-        # ---- 2. features
-        t = time.time()
-        eo = pycolmap.FeatureExtractionOptions()
-        eo.num_threads = int(num_threads)
-        eo.sift.max_num_features = int(options["max_features"])
-        ro = pycolmap.ImageReaderOptions()
-        ro.camera_model = options["camera_model"]
-        for group in groups:
-            pycolmap.extract_features(db_path, sfm_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
-                                      reader_options=ro, extraction_options=eo, device=device)
-        db = pycolmap.Database.open(str(db_path))
-        try:
-            n_img, n_kp = db.num_images(), db.num_keypoints()
-            in_db = {im.name for im in db.read_all_images() if db.num_keypoints_for_image(im.image_id) > 0}
-        finally:
-            db.close()
-        stage["features"] = time.time() - t
-        unread = [n for n in names if n not in in_db]
-        if unread:
-            say(f"{len(unread)} image(s) COLMAP could not read or found no features in: {', '.join(unread[:10])}"
-                + (" ..." if len(unread) > 10 else ""))
-        if len(in_db) < MIN_IMAGES:
-            raise SceneError(f"{sfm_dir}: features in only {len(in_db)} of {len(names)} images; structure from "
-                             f"motion needs at least {MIN_IMAGES} overlapping photos")
-        say(f"features: {n_kp} SIFT keypoints ({n_kp / max(n_img, 1):.0f} per image), {stage['features']:.1f} s")
-
-        # ---- 3. matching
-        t = time.time()
-        mo = pycolmap.FeatureMatchingOptions()
-        mo.num_threads = int(num_threads)
-        vo = pycolmap.TwoViewGeometryOptions()
-        vo.ransac.random_seed = int(options["seed"])
-        if kind == "exhaustive":
-            num_pairs = len(names) * (len(names) - 1) // 2
-            pycolmap.match_exhaustive(db_path, matching_options=mo, verification_options=vo, device=device)
-        else:
-            pairs = sequential_pairs(names, options["overlap"], True, options["loop_keyframes"])
-            num_pairs = len(pairs)
-            pair_file = work / "pairs.txt"
-            pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-            po = pycolmap.ImportedPairingOptions()
-            po.match_list_path = str(pair_file)
-            pycolmap.match_image_pairs(db_path, matching_options=mo, pairing_options=po, verification_options=vo,
-                                       device=device)
-        db = pycolmap.Database.open(str(db_path))
-        try:
-            n_verified = db.num_verified_image_pairs()
-        finally:
-            db.close()
-        stage["matching"] = time.time() - t
-        say(f"matching ({kind}): {num_pairs} pairs, {n_verified} verified, {stage['matching']:.1f} s")
-        if n_verified == 0:
-            raise SceneError(f"{sfm_dir}: the images do not match each other (0 of {num_pairs} image pairs "
-                             "share a verified view); SfM needs overlapping photos of one scene")
-
-        # ---- 4. mapping
-        t = time.time()
-        mp = pycolmap.IncrementalPipelineOptions()
-        mp.min_model_size = MIN_IMAGES
-        mp.num_threads = int(num_threads)
-        mp.random_seed = int(options["seed"])
-        mp.mapper.random_seed = int(options["seed"])
-        mp.triangulation.random_seed = int(options["seed"])
-        recs = pycolmap.incremental_mapping(db_path, sfm_dir, work / "sparse", options=mp)
-        stage["mapping"] = time.time() - t
-    models = sorted(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), reverse=True)
-    if not models:
-        raise SceneError(f"{sfm_dir}: structure from motion found no model: the {len(names)} images do not overlap "
-                         f"enough ({n_verified} of {num_pairs} pairs matched, none well enough to start a "
-                         f"reconstruction of {MIN_IMAGES} images)")
-    best = models[0]
-    if best.num_reg_images() < MIN_IMAGES:
-        raise SceneError(f"{sfm_dir}: structure from motion reconstructed only {best.num_reg_images()} of "
-                         f"{len(names)} images together; it needs at least {MIN_IMAGES} overlapping photos")
-    say(f"mapping: {len(models)} model(s), largest {best.num_reg_images()}/{len(names)} images, "
-        f"{best.num_points3D()} points, reprojection error {best.compute_mean_reprojection_error():.3f} px, "
-        f"{stage['mapping']:.1f} s" + (f" (other models: {', '.join(str(m.num_reg_images()) for m in models[1:])} "
-                                       "images, not kept)" if len(models) > 1 else ""))
-    shutil.rmtree(work / "sparse", ignore_errors=True)
-    info = {"num_models": len(models), "num_pairs": num_pairs, "num_verified_pairs": n_verified,
-            "other_models": [m.num_reg_images() for m in models[1:]]}
-    return best, info
-
-
-def _mapping_only_points(pycolmap, rec, qset: set, db_path: Path, sfm_dir: Path, work: Path, options: dict,
-                         num_threads: int):
-    """The model with the query frames de-registered and every point re-triangulated
-    from the mapping images (poses and intrinsics fixed)."""
-    mrec = pycolmap.Reconstruction(rec)
-    for i in list(mrec.reg_image_ids()):
-        im = mrec.image(i)
-        if im.name in qset:
-            mrec.deregister_frame(im.frame_id)
-    out = work / "triangulated"
-    shutil.rmtree(out, ignore_errors=True)
-    out.mkdir(parents=True)
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = int(num_threads)
-    opts.random_seed = int(options["seed"])
-    opts.triangulation.random_seed = int(options["seed"])
-    with _quiet_colmap():
-        tri = pycolmap.triangulate_points(mrec, str(db_path), str(sfm_dir), str(out), clear_points=True,
-                                          options=opts, refine_intrinsics=False)
-    qids = {rec.image(i).image_id for i in rec.reg_image_ids() if rec.image(i).name in qset}
-    bad = [pid for pid, p in tri.points3D.items() if any(el.image_id in qids for el in p.track.elements)]
-    if bad:  # cannot happen (the query frames are not registered); kept as a guard
-        for pid in bad:
-            tri.delete_point3D(pid)
-    return tri
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def sfm_command(args: argparse.Namespace) -> int:
-    """``gsplatloc sfm INPUT --out SCENE [--fps F] [--query-every K] [--matcher M] [--max-side PX]``."""
-    src = Path(args.input)
-    if not src.exists():
-        raise SceneError(f"{src}: no such folder or video")
-    report = run_sfm(
-        src, args.out,
-        query_every=getattr(args, "query_every", None),
-        matcher=getattr(args, "matcher", "auto") or "auto",
-        max_side=getattr(args, "max_side", None),
-        fps=float(getattr(args, "fps", 2.0) or 2.0),
-        progress=True,
-    )
-    if report.unregistered:
-        print(f"warning: {len(report.unregistered)} of {report.num_images} images did not register "
-              f"(listed in {Path(args.out) / 'scene.json'} under sfm.unregistered)")
-    return 0

@@ -41,7 +41,8 @@ import numpy as np
 from ...errors import SceneError
 from ...geometry import quat_to_rotmat
 from ..imageio import image_size
-from ..scene import Camera, Distortion, Frame, Scene, undistorted_camera
+from ..scene import Camera, Distortion, Frame, Scene
+from .common import UNDISTORT_MODES, UndistortMode, check_choice, distorted_pinhole, no_points, scene_folder
 
 log = logging.getLogger(__name__)
 
@@ -110,22 +111,32 @@ class NVM:
         lines = text.splitlines()
         if not lines or not lines[0].startswith("NVM_V3"):
             raise SceneError(f"{self.path}:1: not an NVM_V3 file")
-        it = iter(enumerate(lines[1:], start=2))
+        self._lines = iter(enumerate(lines[1:], start=2))
+        ncam = self._parse_cameras()
+        rows = self._point_rows()
+        if not self._parse_points_fast(rows):
+            self._parse_points_slow(rows)
+        del self._lines
+        if len(self.meas_cam) and (self.meas_cam.min() < 0 or self.meas_cam.max() >= ncam):
+            raise SceneError(f"{self.path}: a point measurement refers to a camera index outside 0..{ncam - 1}")
 
-        def next_data():
-            for i, line in it:
-                s = line.strip()
-                if s and not s.startswith("#"):
-                    return i, s
-            return None, None
+    def _next_data(self) -> tuple[Optional[int], Optional[str]]:
+        """(line number, stripped text) of the next non-blank, non-comment line, or (None, None)."""
+        for i, line in self._lines:
+            s = line.strip()
+            if s and not s.startswith("#"):
+                return i, s
+        return None, None
 
-        i, s = next_data()
+    def _parse_cameras(self) -> int:
+        """Read the camera count and lines into focal / radial / center / names; returns the count."""
+        i, s = self._next_data()
         try:
             ncam = int(s)
         except (TypeError, ValueError):
             raise SceneError(f"{self.path}:{i}: expected the number of cameras") from None
         for _ in range(ncam):
-            i, s = next_data()
+            i, s = self._next_data()
             if s is None:
                 raise SceneError(f"{self.path}: ends before its {ncam} cameras")
             tok = s.split()
@@ -141,7 +152,11 @@ class NVM:
             self.names.append(key)
             self.focal[key], self.radial[key] = f, k
             self.center[key] = np.array([cx, cy, cz])
-        i, s = next_data()
+        return ncam
+
+    def _point_rows(self) -> list[tuple[int, str]]:
+        """(line number, text) of each point line (the count line first; none if absent)."""
+        i, s = self._next_data()
         npts = 0
         if s is not None:
             try:
@@ -150,14 +165,11 @@ class NVM:
                 raise SceneError(f"{self.path}:{i}: expected the number of points") from None
         rows = []
         for _ in range(npts):
-            i, line = next_data()
+            i, line = self._next_data()
             if line is None:
                 raise SceneError(f"{self.path}: ends before its {npts} points")
             rows.append((i, line))
-        if not self._parse_points_fast(rows):
-            self._parse_points_slow(rows)
-        if len(self.meas_cam) and (self.meas_cam.min() < 0 or self.meas_cam.max() >= ncam):
-            raise SceneError(f"{self.path}: a point measurement refers to a camera index outside 0..{ncam - 1}")
+        return rows
 
     def _set_points(self, xyz, rgb, cam, pt, uv) -> None:
         self.xyz, self.rgb = xyz, rgb
@@ -225,17 +237,13 @@ def read(
     nvm: str = "reconstruction.nvm",
     nvm_image_size: Optional[Sequence[int]] = None,
     undistort: bool = True,
-    undistort_mode: str = "crop",
+    undistort_mode: UndistortMode = "crop",
     min_mapping_views: int = 2,
     focal: Optional[float] = None,
-    **_ignored,
 ) -> Scene:
     """Read a Cambridge Landmarks scene (see the module docstring for the conventions)."""
-    if _ignored:
-        log.debug("%s reader: options %s do not apply", "cambridge", sorted(_ignored))
-    root = Path(path)
-    if not root.is_dir():
-        raise SceneError(f"{root}: no such scene folder")
+    check_choice("undistort_mode", undistort_mode, UNDISTORT_MODES)
+    root = scene_folder(path)
     splits = {s: root / s for s in SPLITS if (root / s).is_file()}
     if not splits:
         raise SceneError(f"{root}: no dataset_train.txt / dataset_test.txt")
@@ -243,59 +251,15 @@ def read(
     model = NVM(nvm_path) if nvm_path.is_file() else None
     if model is None and focal is None:
         raise SceneError(f"{nvm_path}: missing (it gives the intrinsics; pass focal= to read without it)")
-
     entries = {s: read_split(p) for s, p in splits.items()}
-    sizes: dict[str, tuple[int, int]] = {}
-    for s, rows in entries.items():
-        for i, name, _, _ in rows:
-            img = root / name
-            if not img.is_file():
-                raise SceneError(f"{img}: image listed in {s} (line {i}) but absent")
-            sizes[name] = image_size(img)
-
-    # NVM focal -> these images: scale = image width / width the NVM was built on.
-    W0, H0 = next(iter(sizes.values()))
-    scale, size_note = 1.0, "NVM focal used as is"
-    if nvm_image_size is not None:
-        wn, hn = (int(v) for v in nvm_image_size)
-        scale, size_note = W0 / wn, f"nvm_image_size {wn}x{hn} given"
-    elif model is not None and len(model.meas_uv):
-        ext = np.abs(model.meas_uv).max(axis=0)
-        if ext[0] > 0.5 * W0 * 1.02 or ext[1] > 0.5 * H0 * 1.02:
-            wn, hn = NVM_SIZE
-            if ext[0] > 0.5 * wn * 1.02 or ext[1] > 0.5 * hn * 1.02 or abs(W0 / H0 - wn / hn) > 0.01:
-                raise SceneError(
-                    f"{nvm_path}: measurements reach +-{ext[0]:.0f} x {ext[1]:.0f} px, beyond the {W0}x{H0} images: "
-                    "pass nvm_image_size=(w, h) of the images the NVM was built on"
-                )
-            scale, size_note = W0 / wn, f"measurements exceed {W0}x{H0}: NVM size taken as {wn}x{hn}"
-    fallback = []
-    med_focal = float(np.median(list(model.focal.values()))) if model is not None and model.focal else None
-
-    def camera_for(name: str, where: str) -> tuple[Camera, Optional[Distortion]]:
-        W, H = sizes[name]
-        if (W, H) != (W0, H0):
-            raise SceneError(f"{root / name}: image is {W}x{H}, others are {W0}x{H0}")
-        key = _key(name)
-        if focal is not None:
-            f, k = float(focal), 0.0
-        elif key in model.focal:
-            f, k = model.focal[key] * scale, model.radial[key]
-        else:
-            fallback.append(name)
-            f, k = med_focal * scale, 0.0
-        src = Camera(W, H, f, f, W / 2.0, H / 2.0)
-        if not undistort or k == 0.0:
-            return src, None
-        if abs(k) * 0.25 * (W * W + H * H) / (f * f) > 0.5:
-            raise SceneError(f"{where}: radial distortion {k} is implausible for focal {f:.1f} (NVM uses normalised coordinates)")
-        dist = Distortion(K=tuple(src.K.ravel().tolist()), coeffs=(-k, 3 * k * k, 0.0, 0.0, -12 * k ** 3))
-        return undistorted_camera(dist, W, H, undistort_mode), dist
+    sizes = _image_sizes(root, entries)
+    scale, size_note = _nvm_scale(model, nvm_path, next(iter(sizes.values())), nvm_image_size)
+    cams = _Intrinsics(root, sizes, model, focal, scale, undistort, undistort_mode)
 
     def frames_of(split: str) -> list[Frame]:
         out = []
         for i, name, R, t in entries.get(split, []):
-            native, dist = camera_for(name, f"{splits[split]}:{i}")
+            native, dist = cams.camera(name, f"{splits[split]}:{i}")
             out.append(Frame(name=name, image_path=root / name, camera=native, R=R, t=t, native=native, distortion=dist))
         return out
 
@@ -307,25 +271,98 @@ def read(
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
         raise SceneError(f"{root}: image {dup} is listed twice (train and test?)")
-
     meta = {"intrinsics": size_note + (f"; scale {scale:.4g}" if scale != 1.0 else ""),
             "radial": "undistorted at load" if undistort else "ignored"}
-    if fallback:
-        log.warning("%s: %d images not in the NVM use the median focal", root, len(fallback))
-        meta["median_focal_for"] = fallback
-    if model is not None and len(model.xyz):
-        mkeys = {_key(f.name) for f in mapping}
-        is_map = np.array([k in mkeys for k in model.names], dtype=bool)
-        nmap = np.bincount(model.meas_pt[is_map[model.meas_cam]], minlength=len(model.xyz)) if len(model.meas_cam) else None
-        keep = nmap >= int(min_mapping_views) if nmap is not None and is_map.any() else np.ones(len(model.xyz), bool)
-        points, colors = model.xyz[keep], model.rgb[keep]
-        meta["points_source"] = f"{nvm}: {int(keep.sum())} of {len(keep)} points (>= {min_mapping_views} mapping views)"
-        # Sanity: the NVM's camera centres should be the dataset's (same reconstruction).
-        d = [np.linalg.norm(model.center[_key(f.name)] - f.center) for f in mapping if _key(f.name) in model.center]
-        if d:
-            meta["nvm_center_median_diff"] = float(np.median(d))
-    else:
-        points, colors = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-        meta["points_source"] = "none"
+    if cams.fallback:
+        log.warning("%s: %d images not in the NVM use the median focal", root, len(cams.fallback))
+        meta["median_focal_for"] = cams.fallback
+    points, colors = _mapping_points(model, mapping, int(min_mapping_views), nvm, meta)
     return Scene(name=root.resolve().name, root=root, mapping=mapping, queries=queries, points=points,
                  colors=colors, units="metres", format="cambridge", meta=meta)
+
+
+def _image_sizes(root: Path, entries: dict) -> dict[str, tuple[int, int]]:
+    """(width, height) of every image the splits list; one-line error for a missing one."""
+    sizes: dict[str, tuple[int, int]] = {}
+    for s, rows in entries.items():
+        for i, name, _, _ in rows:
+            img = root / name
+            if not img.is_file():
+                raise SceneError(f"{img}: image listed in {s} (line {i}) but absent")
+            sizes[name] = image_size(img)
+    return sizes
+
+
+def _nvm_scale(model: Optional[NVM], nvm_path: Path, size: tuple[int, int],
+               nvm_image_size: Optional[Sequence[int]]) -> tuple[float, str]:
+    """(scale, note): NVM focal -> these ``size`` (W0, H0) images, image width / width the
+    NVM was built on (see the module docstring)."""
+    W0, H0 = size
+    if nvm_image_size is not None:
+        wn, hn = (int(v) for v in nvm_image_size)
+        return W0 / wn, f"nvm_image_size {wn}x{hn} given"
+    if model is None or not len(model.meas_uv):
+        return 1.0, "NVM focal used as is"
+    ext = np.abs(model.meas_uv).max(axis=0)
+    if not (ext[0] > 0.5 * W0 * 1.02 or ext[1] > 0.5 * H0 * 1.02):
+        return 1.0, "NVM focal used as is"
+    wn, hn = NVM_SIZE
+    if ext[0] > 0.5 * wn * 1.02 or ext[1] > 0.5 * hn * 1.02 or abs(W0 / H0 - wn / hn) > 0.01:
+        raise SceneError(
+            f"{nvm_path}: measurements reach +-{ext[0]:.0f} x {ext[1]:.0f} px, beyond the {W0}x{H0} images: "
+            "pass nvm_image_size=(w, h) of the images the NVM was built on"
+        )
+    return W0 / wn, f"measurements exceed {W0}x{H0}: NVM size taken as {wn}x{hn}"
+
+
+class _Intrinsics:
+    """Per-image cameras of a Cambridge scene: the NVM focal (scaled) or ``focal``, the
+    median NVM focal for images the NVM lacks (listed in ``fallback``)."""
+
+    def __init__(self, root: Path, sizes: dict, model: Optional[NVM], focal: Optional[float], scale: float,
+                 undistort: bool, undistort_mode: str):
+        self.root, self.sizes, self.model, self.focal, self.scale = root, sizes, model, focal, scale
+        self.undistort, self.undistort_mode = undistort, undistort_mode
+        self.size0 = next(iter(sizes.values()))
+        self.med_focal = float(np.median(list(model.focal.values()))) if model is not None and model.focal else None
+        self.fallback: list[str] = []
+
+    def camera(self, name: str, where: str) -> tuple[Camera, Optional[Distortion]]:
+        """(native PINHOLE camera, Distortion or None) of image ``name``."""
+        W, H = self.sizes[name]
+        if (W, H) != self.size0:
+            raise SceneError(f"{self.root / name}: image is {W}x{H}, others are {self.size0[0]}x{self.size0[1]}")
+        key = _key(name)
+        if self.focal is not None:
+            f, k = float(self.focal), 0.0
+        elif key in self.model.focal:
+            f, k = self.model.focal[key] * self.scale, self.model.radial[key]
+        else:
+            self.fallback.append(name)
+            f, k = self.med_focal * self.scale, 0.0
+        src = Camera(W, H, f, f, W / 2.0, H / 2.0)
+        if not self.undistort or k == 0.0:
+            return src, None
+        if abs(k) * 0.25 * (W * W + H * H) / (f * f) > 0.5:
+            raise SceneError(f"{where}: radial distortion {k} is implausible for focal {f:.1f} (NVM uses normalised coordinates)")
+        return distorted_pinhole(src, (-k, 3 * k * k, 0.0, 0.0, -12 * k ** 3), self.undistort_mode)
+
+
+def _mapping_points(model: Optional[NVM], mapping: list[Frame], min_mapping_views: int, nvm: str,
+                    meta: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The NVM points measured in at least ``min_mapping_views`` mapping images: xyz [P,3],
+    rgb [P,3] uint8 (all points when no measurement names a mapping image). Adds
+    ``points_source`` (and ``nvm_center_median_diff``) to ``meta``."""
+    if model is None or not len(model.xyz):
+        meta["points_source"] = "none"
+        return no_points()
+    mkeys = {_key(f.name) for f in mapping}
+    is_map = np.array([k in mkeys for k in model.names], dtype=bool)
+    nmap = np.bincount(model.meas_pt[is_map[model.meas_cam]], minlength=len(model.xyz)) if len(model.meas_cam) else None
+    keep = nmap >= min_mapping_views if nmap is not None and is_map.any() else np.ones(len(model.xyz), bool)
+    meta["points_source"] = f"{nvm}: {int(keep.sum())} of {len(keep)} points (>= {min_mapping_views} mapping views)"
+    # Sanity: the NVM's camera centres should be the dataset's (same reconstruction).
+    d = [np.linalg.norm(model.center[_key(f.name)] - f.center) for f in mapping if _key(f.name) in model.center]
+    if d:
+        meta["nvm_center_median_diff"] = float(np.median(d))
+    return model.xyz[keep], model.rgb[keep]

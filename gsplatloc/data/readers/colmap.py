@@ -34,8 +34,10 @@ import numpy as np
 
 from ...errors import SceneError
 from ...geometry import is_rotation, orthonormalize
-from ..scene import Camera, Distortion, Frame, Scene, undistorted_camera
+from ..scene import Camera, Distortion, Frame, Scene
 from ..depth import backproject_depth
+from .common import (UNDISTORT_MODES, UndistortMode, check_choice, distorted_pinhole, no_points, read_name_list,
+                     reconstruction_points, scene_folder, split_every)
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +79,7 @@ def detect(path: Path) -> bool:
 # --------------------------------------------------------------------------- cameras
 
 
-def camera_to_pinhole(model: str, width: int, height: int, params, undistort: str = "crop",
+def camera_to_pinhole(model: str, width: int, height: int, params, undistort: UndistortMode = "crop",
                       where: str = "camera") -> tuple[Camera, Optional[Distortion]]:
     """A COLMAP camera (model name, size, params) -> (PINHOLE native camera, Distortion or None)."""
     p = [float(v) for v in params]
@@ -113,10 +115,9 @@ def camera_to_pinhole(model: str, width: int, height: int, params, undistort: st
         fx, fy, cx, cy = p[:4]
         coeffs = tuple(p[4:8])
     src = Camera(width, height, fx, fy, cx, cy)  # validates the values
-    dist = Distortion(K=tuple(src.K.ravel().tolist()), coeffs=tuple(float(c) for c in coeffs), fisheye=fisheye)
-    if not any(dist.coeffs):
+    if not any(coeffs):
         return src, None
-    return undistorted_camera(dist, width, height, undistort), dist
+    return distorted_pinhole(src, coeffs, undistort, fisheye)
 
 
 # --------------------------------------------------------------------------- text pre-check
@@ -171,15 +172,6 @@ def _check_text_model(mdir: Path) -> None:
 # --------------------------------------------------------------------------- reading
 
 
-def _read_names(path: Path) -> list[tuple[int, str]]:
-    out = []
-    for i, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
-        name = line.strip()
-        if name and not name.startswith("#"):
-            out.append((i, name))
-    return out
-
-
 def _depth_for(root: Path, name: str) -> Optional[Path]:
     d = root / "depths"
     if not d.is_dir():
@@ -205,13 +197,12 @@ def load_reconstruction(mdir: Path):
 
 def read(
     path: Path,
-    undistort: str = "crop",
+    undistort: UndistortMode = "crop",
     test_list: str = "test.txt",
     test_every: Optional[int] = None,
     images_dir: str = "images",
     depth_scale: float = 1000.0,
     depth_points: bool = True,
-    **_ignored,
 ) -> Scene:
     """Read a canonical scene.
 
@@ -220,11 +211,8 @@ def read(
         frame (sorted by name, starting at the first) when given, else no queries.
     depth_points: back-project depths when the model has no points3D.
     """
-    if _ignored:
-        log.debug("%s reader: options %s do not apply", "colmap", sorted(_ignored))
-    root = Path(path)
-    if not root.is_dir():
-        raise SceneError(f"{root}: no such scene folder")
+    check_choice("undistort", undistort, UNDISTORT_MODES)
+    root = scene_folder(path)
     mdir = model_dir(root)
     if mdir is None:
         raise SceneError(f"{root}: no COLMAP model (expected sparse/0/ or sparse/ with cameras and images .txt/.bin)")
@@ -232,12 +220,31 @@ def read(
     if not img_root.is_dir():
         raise SceneError(f"{img_root}: missing images folder")
     rec = load_reconstruction(mdir)
+    cams = {cid: camera_to_pinhole(c.model.name, c.width, c.height, c.params, undistort, where=f"{mdir}: camera {cid}")
+            for cid, c in rec.cameras.items()}
+    frames = _posed_frames(rec, root, mdir, img_root, cams, depth_scale)
+    qset = _query_names(root / test_list, test_every, frames)
+    names = sorted(frames)
+    mapping = [frames[n] for n in names if n not in qset]
+    queries = [frames[n] for n in names if n in qset]
+    points, colors, source = _initial_points(rec, mapping, depth_points)
+    meta = {**_scene_json(root), "points_source": source, "model_dir": str(mdir.relative_to(root))}
+    return Scene(
+        name=str(meta.get("name") or root.resolve().name),
+        root=root,
+        mapping=mapping,
+        queries=queries,
+        points=points,
+        colors=colors,
+        units=str(meta.get("units", "unknown")),
+        format="colmap",
+        meta=meta,
+    )
 
-    cams: dict[int, tuple[Camera, Optional[Distortion]]] = {}
-    for cid, c in rec.cameras.items():
-        cams[cid] = camera_to_pinhole(c.model.name, c.width, c.height, c.params, undistort,
-                                      where=f"{mdir}: camera {cid}")
 
+def _posed_frames(rec, root: Path, mdir: Path, img_root: Path, cams: dict, depth_scale: float) -> dict[str, Frame]:
+    """Frame by image name for every posed image of ``rec`` (unposed ones are logged and
+    skipped); ``cams``: camera id -> (native PINHOLE camera, Distortion or None)."""
     frames: dict[str, Frame] = {}
     for im in sorted(rec.images.values(), key=lambda im: im.name):
         if not im.has_pose:
@@ -258,54 +265,41 @@ def read(
         )
     if not frames:
         raise SceneError(f"{mdir}: the model has no posed images")
+    return frames
 
-    names = sorted(frames)
-    tl = root / test_list
-    if tl.is_file():
-        query_names = []
-        for i, name in _read_names(tl):
-            if name not in frames:
-                raise SceneError(f"{tl}:{i}: {name} is not an image of the model")
-            query_names.append(name)
-        qset = set(query_names)
-    elif test_every:
-        qset = set(names[:: int(test_every)])
-    else:
+
+def _query_names(test_list: Path, test_every: Optional[int], frames: dict[str, Frame]) -> set[str]:
+    """Query image names: those of ``test_list`` when it exists, else every
+    ``test_every``-th name (sorted), else none."""
+    if test_list.is_file():
         qset = set()
-    mapping = [frames[n] for n in names if n not in qset]
-    queries = [frames[n] for n in names if n in qset]
+        for i, name in read_name_list(test_list):
+            if name not in frames:
+                raise SceneError(f"{test_list}:{i}: {name} is not an image of the model")
+            qset.add(name)
+        return qset
+    return set(split_every(sorted(frames), test_every)[1])
 
-    pts = rec.points3D
-    if len(pts):
-        ids = sorted(pts)
-        points = np.array([pts[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
-        colors = np.array([pts[i].color for i in ids], dtype=np.uint8).reshape(-1, 3)
-        source = "points3D"
-    elif depth_points and any(f.depth_path is not None for f in mapping):
-        points, colors = backproject_depth(mapping)
-        source = "depth back-projection"
-    else:
-        points, colors = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-        source = "none"
 
-    meta: dict = {}
+def _initial_points(rec, mapping: list[Frame], depth_points: bool) -> tuple[np.ndarray, np.ndarray, str]:
+    """points3D of the model, else the mapping frames' depth back-projected (when
+    ``depth_points``), else none: (xyz [P,3], rgb [P,3] uint8, source description)."""
+    if len(rec.points3D):
+        return (*reconstruction_points(rec), "points3D")
+    if depth_points and any(f.depth_path is not None for f in mapping):
+        return (*backproject_depth(mapping), "depth back-projection")
+    return (*no_points(), "none")
+
+
+def _scene_json(root: Path) -> dict:
+    """The optional ``scene.json`` object ({} when absent); one-line error when malformed."""
     sj = root / "scene.json"
-    if sj.is_file():
-        try:
-            meta = json.loads(sj.read_text())
-        except (ValueError, UnicodeDecodeError) as e:
-            raise SceneError(f"{sj}: not valid JSON ({e})") from None
-        if not isinstance(meta, dict):
-            raise SceneError(f"{sj}: expected a JSON object")
-    meta = {**meta, "points_source": source, "model_dir": str(mdir.relative_to(root))}
-    return Scene(
-        name=str(meta.get("name") or root.resolve().name),
-        root=root,
-        mapping=mapping,
-        queries=queries,
-        points=points,
-        colors=colors,
-        units=str(meta.get("units", "unknown")),
-        format="colmap",
-        meta=meta,
-    )
+    if not sj.is_file():
+        return {}
+    try:
+        meta = json.loads(sj.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise SceneError(f"{sj}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise SceneError(f"{sj}: expected a JSON object")
+    return meta

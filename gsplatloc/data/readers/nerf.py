@@ -50,7 +50,8 @@ import numpy as np
 from ...errors import SceneError
 from ...geometry import is_rotation, opengl_c2w_to_w2c, orthonormalize
 from ..imageio import image_size
-from ..scene import Camera, Distortion, Frame, Scene, undistorted_camera
+from ..scene import Camera, Frame, Scene
+from .common import UNDISTORT_MODES, UndistortMode, check_choice, distorted_pinhole, scene_folder, split_every
 
 log = logging.getLogger(__name__)
 
@@ -140,8 +141,7 @@ def _camera(meta: dict, fr: dict, W: int, H: int, undistort: str, where: str):
         raise SceneError(f"{where}: camera_model {model} is not supported (PINHOLE, OPENCV, OPENCV_FISHEYE)")
     if not any(coeffs):
         return src, None
-    dist = Distortion(K=tuple(src.K.ravel().tolist()), coeffs=tuple(float(c) for c in coeffs), fisheye=fisheye)
-    return undistorted_camera(dist, W, H, undistort), dist
+    return distorted_pinhole(src, coeffs, undistort, fisheye)
 
 
 def _frames(json_path: Path, undistort: str) -> tuple[list[Frame], dict]:
@@ -266,17 +266,13 @@ def read(
     path: Path,
     test_every: int = 8,
     use_val: bool = False,
-    undistort: str = "crop",
+    undistort: UndistortMode = "crop",
     num_random_points: int = 20_000,
     seed: int = 0,
-    **_ignored,
 ) -> Scene:
     """Read a NeRF-style scene (see the module docstring)."""
-    if _ignored:
-        log.debug("%s reader: options %s do not apply", "nerf", sorted(_ignored))
-    root = Path(path)
-    if not root.is_dir():
-        raise SceneError(f"{root}: no such scene folder")
+    check_choice("undistort", undistort, UNDISTORT_MODES)
+    root = scene_folder(path)
     train_json, single = root / "transforms_train.json", root / "transforms.json"
     test_json, val_json = root / "transforms_test.json", root / "transforms_val.json"
     if train_json.is_file():
@@ -293,11 +289,8 @@ def read(
         queries = sorted(_frames(test_json, undistort)[0], key=lambda f: f.name)
         split = test_json.name
     elif test_every:
-        k = int(test_every)
-        queries = mapping[::k]
-        q = {id(f) for f in queries}
-        mapping = [f for f in mapping if id(f) not in q]
-        split = f"every {k}-th frame of {main_json.name} (sorted by name)"
+        mapping, queries = split_every(mapping, test_every)
+        split = f"every {int(test_every)}-th frame of {main_json.name} (sorted by name)"
     else:
         queries, split = [], "none"
     if not mapping:

@@ -35,7 +35,9 @@ from typing import Optional
 from ...errors import SceneError
 from ...util import write_json
 from ..scene import Scene
-from ...sfm.pipeline import IMAGE_EXTENSIONS, file_stamp, list_images, run_sfm
+from ...sfm.pairs import IMAGE_EXTENSIONS, MATCHERS, Matcher, list_images
+from ...sfm.pipeline import file_stamp, run_sfm
+from .common import UNDISTORT_MODES, UndistortMode, check_choice, read_name_list
 
 log = logging.getLogger(__name__)
 
@@ -70,41 +72,37 @@ def cache_dir(path: Path) -> Path:
 
 
 def _read_queries(path: Path) -> Optional[list[str]]:
+    """The names ``path/test.txt`` lists (None when there is no test.txt)."""
     tl = path / "test.txt"
-    if not tl.is_file():
-        return None
-    names = []
-    for line in tl.read_text(errors="replace").splitlines():
-        n = line.strip()
-        if n and not n.startswith("#"):
-            names.append(n)
-    return names
+    return [n for _, n in read_name_list(tl)] if tl.is_file() else None
 
 
 def read(
     path: Path,
     query_every: Optional[int] = None,
-    matcher: str = "auto",
+    matcher: Matcher = "auto",
     sfm_max_side: Optional[int] = None,
     progress: bool = True,
-    **options,
+    test_every: Optional[int] = None,
+    undistort: UndistortMode = "crop",
 ) -> Scene:
     """Run (or reuse) SfM on the photo folder ``path`` and read the canonical result.
 
-    query_every: every K-th registered image is a query (else ``test.txt``, else none).
+    query_every: every K-th registered image is a query (else ``test.txt``, else none);
+        ``test_every`` is an alias (``query_every`` wins when both are given).
     matcher: "auto" | "exhaustive" | "sequential".
     sfm_max_side: resize the photos for SfM (the scene keeps that size).
-    Other options go to the colmap reader (e.g. ``undistort``); ``test_every`` is an
-    alias of ``query_every``.
+    undistort: "crop" | "keep", for the colmap reader of the SfM scene.
     """
     from . import colmap
 
+    check_choice("matcher", matcher, MATCHERS)
+    check_choice("undistort", undistort, UNDISTORT_MODES)
     path = Path(path)
     if not detect(path):
         raise SceneError(f"{path}: not a folder of images (it must hold only image files, and optionally test.txt)")
-    if query_every is None and options.get("test_every"):
-        query_every = options.pop("test_every")
-    options.pop("test_every", None)
+    if query_every is None and test_every:
+        query_every = test_every
     names = list_images(path)
     queries = None if query_every else _read_queries(path)
     if queries is not None:
@@ -112,35 +110,40 @@ def read(
         if unknown:
             raise SceneError(f"{path / 'test.txt'}: {unknown[0]} is not an image of the folder")
     cache = cache_dir(path)
-    scene_dir, work_dir = cache / "scene", cache / "work"
+    scene_dir = cache / "scene"
     want = {"images": [file_stamp(path / n) for n in names], "matcher": matcher, "max_side": sfm_max_side,
             "query_every": query_every, "queries": sorted(queries) if queries is not None else None}
-    split_keys = ("query_every", "queries")
-    explicit = query_every is not None or queries is not None
-    meta = _scene_meta(scene_dir)
-    have = (meta or {}).get("sfm", {}).get("request") or {}
-    same_sfm = meta is not None and (scene_dir / "sparse").is_dir() and all(
-        have.get(k) == v for k, v in want.items() if k not in split_keys)
-    if same_sfm and (not explicit or all(have.get(k) == want[k] for k in split_keys)):
-        split = (f"every {have['query_every']}-th image a query" if have.get("query_every")
-                 else f"{len(have['queries'])} listed queries" if have.get("queries") else "no queries")
-        log.info("%s: reusing the SfM scene in %s (%s)", path, scene_dir, split)
-        if progress:
-            print(f"sfm: reusing {scene_dir} (same images and options; {split})", flush=True)
-    else:
+    if not _reuse(path, scene_dir, want, explicit=query_every is not None or queries is not None, progress=progress):
         cache.mkdir(parents=True, exist_ok=True)
         report = run_sfm(path, scene_dir, query_every=query_every, queries=queries, matcher=matcher,
-                         max_side=sfm_max_side, progress=progress, work_dir=work_dir, keep_work=True,
+                         max_side=sfm_max_side, progress=progress, work_dir=cache / "work", keep_work=True,
                          overwrite=True, name=path.resolve().name)
         _write_want(scene_dir, want)
         if report.unregistered:
             log.warning("%s: %d of %d images did not register: %s", path, len(report.unregistered),
                         report.num_images, ", ".join(report.unregistered[:20]))
-    options.pop("test_list", None)
-    scene = colmap.read(scene_dir, **options)
+    scene = colmap.read(scene_dir, undistort=undistort)
     scene.format = "images"
     scene.meta = {**scene.meta, "source": str(path.resolve()), "sfm_cache": str(cache)}
     return scene
+
+
+def _reuse(path: Path, scene_dir: Path, want: dict, explicit: bool, progress: bool) -> bool:
+    """True (and says so) when ``scene_dir`` holds SfM of the same images and options, and
+    with the wanted query split when one is ``explicit`` (else with the split it has)."""
+    split_keys = ("query_every", "queries")
+    meta = _scene_meta(scene_dir)
+    have = (meta or {}).get("sfm", {}).get("request") or {}
+    same_sfm = meta is not None and (scene_dir / "sparse").is_dir() and all(
+        have.get(k) == v for k, v in want.items() if k not in split_keys)
+    if not same_sfm or (explicit and not all(have.get(k) == want[k] for k in split_keys)):
+        return False
+    split = (f"every {have['query_every']}-th image a query" if have.get("query_every")
+             else f"{len(have['queries'])} listed queries" if have.get("queries") else "no queries")
+    log.info("%s: reusing the SfM scene in %s (%s)", path, scene_dir, split)
+    if progress:
+        print(f"sfm: reusing {scene_dir} (same images and options; {split})", flush=True)
+    return True
 
 
 def _scene_meta(scene_dir: Path) -> Optional[dict]:

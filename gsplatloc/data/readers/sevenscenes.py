@@ -47,6 +47,7 @@ from ...errors import SceneError
 from ...geometry import c2w_to_w2c, is_rotation, orthonormalize
 from ..scene import Camera, Distortion, Frame, Scene
 from ..depth import backproject_depth
+from .common import no_points, reconstruction_points, split_every
 
 log = logging.getLogger(__name__)
 
@@ -127,12 +128,9 @@ def read(
     sfm: Optional[str] = None,
     use_depth: bool = True,
     test_every: Optional[int] = None,
-    **_ignored,
 ) -> Scene:
     """Read a 7-Scenes scene. Without split files, ``test_every`` (k: every k-th frame
     in sorted order is a query) or else no queries."""
-    if _ignored:
-        log.debug("%s reader: options %s do not apply", "sevenscenes", sorted(_ignored))
     given = Path(path)
     root = scene_root(given)
     if root is None:
@@ -142,7 +140,6 @@ def read(
     seqs = {int(_SEQ.match(p.name).group(1)): p for p in root.iterdir() if p.is_dir() and _SEQ.match(p.name)}
     if not seqs:
         raise SceneError(f"{root}: no seq-XX folders")
-
     cx, cy = (float(v) for v in principal_point)
     cam = Camera(WIDTH, HEIGHT, float(focal), float(focal), cx, cy)
     dcal = None
@@ -150,63 +147,13 @@ def read(
         dcx, dcy = (float(v) for v in (depth_principal_point or (cx, cy)))
         Kd = Camera(WIDTH, HEIGHT, float(depth_focal), float(depth_focal), dcx, dcy).K
         dcal = Distortion(K=tuple(Kd.ravel().tolist()), coeffs=(0.0, 0.0, 0.0, 0.0))
-
-    frames_by_seq: dict[int, list[Frame]] = {}
-    for seq in sorted(seqs):
-        d = seqs[seq]
-        poses = sorted((int(m.group(1)), p) for p in d.iterdir() if (m := _FRAME.match(p.name)))
-        out = []
-        for idx, pose_path in poses:
-            stem = f"frame-{idx:06d}"
-            color = next((d / f"{stem}.color.{e}" for e in ("png", "jpg", "jpeg") if (d / f"{stem}.color.{e}").is_file()), None)
-            if color is None:
-                raise SceneError(f"{d / (stem + '.color.png')}: image absent (its pose file exists)")
-            depth = d / f"{stem}.depth.png"
-            R, t = read_pose(pose_path)
-            out.append(Frame(
-                name=f"{d.name}/{color.name}", image_path=color, camera=cam, R=R, t=t,
-                depth_path=depth if (use_depth and depth.is_file()) else None, depth_scale=1000.0,
-                depth_calibration=dcal,
-            ))
-        frames_by_seq[seq] = out
+    frames_by_seq = {seq: _sequence_frames(seqs[seq], cam, dcal, use_depth) for seq in sorted(seqs)}
     if not any(frames_by_seq.values()):
         raise SceneError(f"{root}: no frames (frame-XXXXXX.pose.txt) in the seq-XX folders")
-
-    train_f, test_f = root / "TrainSplit.txt", root / "TestSplit.txt"
-    known = set(seqs)
-    if train_f.is_file() or test_f.is_file():
-        test = _split(test_f, known) if test_f.is_file() else []
-        train = _split(train_f, known) if train_f.is_file() else [s for s in sorted(seqs) if s not in test]
-        mapping = [f for s in sorted(set(train)) for f in frames_by_seq[s]]
-        queries = [f for s in sorted(set(test)) for f in frames_by_seq[s]]
-        split = f"TrainSplit {sorted(set(train))} / TestSplit {sorted(set(test))}"
-    else:
-        allf = [f for s in sorted(seqs) for f in frames_by_seq[s]]
-        k = int(test_every) if test_every else 0
-        queries = allf[::k] if k else []
-        q = {id(f) for f in queries}
-        mapping = [f for f in allf if id(f) not in q]
-        split = f"every {k}-th frame" if k else "none (no split files)"
+    mapping, queries, split = _train_test(root, frames_by_seq, test_every)
     if not mapping:
         raise SceneError(f"{root}: no mapping frames (check TrainSplit.txt)")
-
-    model = Path(sfm) if sfm else next((m for m in (root / "sparse" / "0", root / "sparse") if (m / "points3D.bin").is_file() or (m / "points3D.txt").is_file()), None)
-    if model is not None:
-        from .colmap import load_reconstruction
-
-        if not Path(model).is_dir():
-            raise SceneError(f"{model}: no such SfM model folder")
-        rec = load_reconstruction(Path(model))
-        ids = sorted(rec.points3D)
-        points = np.array([rec.points3D[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
-        colors = np.array([rec.points3D[i].color for i in ids], dtype=np.uint8).reshape(-1, 3)
-        source = f"SfM model {model}"
-    elif use_depth:
-        points, colors = backproject_depth(mapping)
-        source = "depth back-projection"
-    else:
-        points, colors = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-        source = "none"
+    points, colors, source = _initial_points(root, sfm, mapping, use_depth)
     return Scene(
         name=root.resolve().name, root=root, mapping=mapping, queries=queries, points=points, colors=colors,
         units="metres", format="7scenes",
@@ -214,3 +161,56 @@ def read(
               + (" resampled into RGB (shared centre assumed)" if dcal else " used as registered"),
               "points_source": source},
     )
+
+
+def _sequence_frames(d: Path, cam: Camera, dcal: Optional[Distortion], use_depth: bool) -> list[Frame]:
+    """The frames of one seq-XX folder in frame order (each pose.txt with its colour image)."""
+    poses = sorted((int(m.group(1)), p) for p in d.iterdir() if (m := _FRAME.match(p.name)))
+    out = []
+    for idx, pose_path in poses:
+        stem = f"frame-{idx:06d}"
+        color = next((d / f"{stem}.color.{e}" for e in ("png", "jpg", "jpeg") if (d / f"{stem}.color.{e}").is_file()), None)
+        if color is None:
+            raise SceneError(f"{d / (stem + '.color.png')}: image absent (its pose file exists)")
+        depth = d / f"{stem}.depth.png"
+        R, t = read_pose(pose_path)
+        out.append(Frame(
+            name=f"{d.name}/{color.name}", image_path=color, camera=cam, R=R, t=t,
+            depth_path=depth if (use_depth and depth.is_file()) else None, depth_scale=1000.0,
+            depth_calibration=dcal,
+        ))
+    return out
+
+
+def _train_test(root: Path, frames_by_seq: dict[int, list[Frame]],
+                test_every: Optional[int]) -> tuple[list[Frame], list[Frame], str]:
+    """(mapping, queries, split description): by TrainSplit.txt / TestSplit.txt when
+    either exists, else every ``test_every``-th frame of all sequences, else no queries."""
+    train_f, test_f = root / "TrainSplit.txt", root / "TestSplit.txt"
+    known = set(frames_by_seq)
+    if train_f.is_file() or test_f.is_file():
+        test = _split(test_f, known) if test_f.is_file() else []
+        train = _split(train_f, known) if train_f.is_file() else [s for s in sorted(known) if s not in test]
+        mapping = [f for s in sorted(set(train)) for f in frames_by_seq[s]]
+        queries = [f for s in sorted(set(test)) for f in frames_by_seq[s]]
+        return mapping, queries, f"TrainSplit {sorted(set(train))} / TestSplit {sorted(set(test))}"
+    k = int(test_every) if test_every else 0
+    mapping, queries = split_every([f for s in sorted(known) for f in frames_by_seq[s]], k)
+    return mapping, queries, (f"every {k}-th frame" if k else "none (no split files)")
+
+
+def _initial_points(root: Path, sfm: Optional[str], mapping: list[Frame],
+                    use_depth: bool) -> tuple[np.ndarray, np.ndarray, str]:
+    """(xyz [P,3], rgb [P,3] uint8, source): the points of the SfM model ``sfm`` (or of
+    ``root/sparse[/0]`` when it has points3D), else the mapping depth back-projected."""
+    model = Path(sfm) if sfm else next((m for m in (root / "sparse" / "0", root / "sparse")
+                                        if (m / "points3D.bin").is_file() or (m / "points3D.txt").is_file()), None)
+    if model is not None:
+        from .colmap import load_reconstruction
+
+        if not model.is_dir():
+            raise SceneError(f"{model}: no such SfM model folder")
+        return (*reconstruction_points(load_reconstruction(model)), f"SfM model {model}")
+    if use_depth:
+        return (*backproject_depth(mapping), "depth back-projection")
+    return (*no_points(), "none")

@@ -37,14 +37,16 @@ from __future__ import annotations
 import logging
 import re
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Literal, Optional, Sequence
 
 import numpy as np
 
 from ...errors import SceneError
 from ...geometry import quat_to_rotmat
-from ..scene import Camera, Distortion, Frame, Scene, undistorted_camera
+from ..scene import Camera, Distortion, Frame, Scene
 from ..depth import backproject_depth
+from .common import (UNDISTORT_MODES, UndistortMode, check_choice, distorted_pinhole, no_points, read_name_list,
+                     scene_folder, split_every)
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +57,7 @@ CAMERAS = {
     "fr3": ((535.4, 539.2, 320.1, 247.6), (0.0, 0.0, 0.0, 0.0, 0.0)),
     "ros": ((525.0, 525.0, 319.5, 239.5), (0.0, 0.0, 0.0, 0.0, 0.0)),
 }
+TumCamera = Literal["fr1", "fr2", "fr3", "ros"]
 DEPTH_SCALE = 5000.0
 _FR = re.compile(r"(?<![a-z])(?:freiburg|fr)_?([123])(?![0-9])", re.IGNORECASE)
 
@@ -179,7 +182,7 @@ def pose_at(t: float, ts, pos, quat, max_difference: float, interpolate: bool, m
 
 def read(
     path: Path,
-    camera: Optional[str] = None,
+    camera: Optional[TumCamera] = None,
     intrinsics: Optional[Sequence[float]] = None,
     max_difference: float = 0.02,
     depth_offset: float = 0.0,
@@ -188,24 +191,50 @@ def read(
     test_every: int = 4,
     test_offset: int = 2,
     stride: int = 1,
-    undistort: str = "crop",
+    undistort: UndistortMode = "crop",
     depth_scale: float = DEPTH_SCALE,
     use_depth: bool = True,
     width: int = 640,
     height: int = 480,
-    **_ignored,
 ) -> Scene:
-    """Read a TUM RGB-D sequence (see the module docstring for every rule and default)."""
-    if _ignored:
-        log.debug("%s reader: options %s do not apply", "tum", sorted(_ignored))
-    root = Path(path)
-    if not root.is_dir():
-        raise SceneError(f"{root}: no such scene folder")
+    """Read a TUM RGB-D sequence (see the module docstring for every rule and default).
+
+    camera: "fr1" | "fr2" | "fr3" | "ros" (any case, "freiburg1" ... too); None: from the
+        folder name.
+    """
+    check_choice("undistort", undistort, UNDISTORT_MODES)
+    if camera is not None and _camera_name(camera) not in CAMERAS:
+        raise SceneError(f"unknown TUM camera {camera!r} (choose {', '.join(CAMERAS)})")
+    root = scene_folder(path)
     for f in ("rgb.txt", "groundtruth.txt"):
         if not (root / f).is_file():
             raise SceneError(f"{root / f}: missing (a TUM RGB-D sequence has rgb.txt and groundtruth.txt)")
+    native, dist, cam_source = _camera(root, camera, intrinsics, int(width), int(height), undistort)
+    frames, dropped = _associated_frames(root, native, dist, depth_scale, max_difference, depth_offset,
+                                         interpolate, max_gt_gap, use_depth)
+    frames = frames[:: max(1, int(stride))]
+    qids, split = _query_ids(root / "test.txt", frames, test_every, test_offset)
+    mapping = [f for f in frames if id(f) not in qids]
+    queries = [f for f in frames if id(f) in qids]
+    if not mapping:
+        raise SceneError(f"{root}: no mapping frames after the query split")
+    points, colors = backproject_depth(mapping) if use_depth else no_points()
+    return Scene(
+        name=root.resolve().name, root=root, mapping=mapping, queries=queries, points=points, colors=colors,
+        units="metres", format="tum",
+        meta={"intrinsics": cam_source, "split": split, "associated": len(frames), "dropped_no_gt": dropped,
+              "points_source": "depth back-projection" if len(points) else "none"},
+    )
 
-    # ---- intrinsics
+
+def _camera_name(camera: str) -> str:
+    """'fr1' for 'FR1', 'freiburg1', ...: the key of CAMERAS a ``camera`` option means."""
+    return camera.lower().replace("freiburg", "fr")
+
+
+def _camera(root: Path, camera: Optional[str], intrinsics: Optional[Sequence[float]], width: int, height: int,
+            undistort: str) -> tuple[Camera, Optional[Distortion], str]:
+    """(native PINHOLE camera, Distortion or None, where the intrinsics came from)."""
     if intrinsics is not None:
         vals = [float(v) for v in intrinsics]
         if len(vals) not in (4, 9):
@@ -213,35 +242,34 @@ def read(
         k4, dcoef = tuple(vals[:4]), tuple(vals[4:]) or (0.0,) * 5
         cam_source = "given"
     else:
-        name = camera.lower().replace("freiburg", "fr") if camera else camera_from_name(root)
+        name = _camera_name(camera) if camera else camera_from_name(root)
         if name is None:
             log.warning("%s: no freiburg1/2/3 in the folder name: using the ROS default intrinsics", root)
             name, cam_source = "ros", "ROS default (folder name has no fr1/fr2/fr3)"
         else:
             cam_source = name
-        if name not in CAMERAS:
-            raise SceneError(f"unknown TUM camera {camera!r} (choose fr1, fr2, fr3 or ros)")
         k4, dcoef = CAMERAS[name]
     fx, fy, cx, cy = k4
-    src = Camera(int(width), int(height), fx, fy, cx + 0.5, cy + 0.5)
-    dist = None
-    native = src
-    if any(dcoef):
-        dist = Distortion(K=tuple(src.K.ravel().tolist()), coeffs=tuple(float(v) for v in dcoef))
-        native = undistorted_camera(dist, src.width, src.height, undistort)
+    src = Camera(width, height, fx, fy, cx + 0.5, cy + 0.5)  # TUM's integer pixel centres -> COLMAP's
+    if not any(dcoef):
+        return src, None, cam_source
+    return (*distorted_pinhole(src, dcoef, undistort), cam_source)
 
-    # ---- lists
+
+def _associated_frames(root: Path, native: Camera, dist: Optional[Distortion], depth_scale: float,
+                       max_difference: float, depth_offset: float, interpolate: bool, max_gt_gap: float,
+                       use_depth: bool) -> tuple[list[Frame], int]:
+    """(frames of the rgb images with ground truth, in time order; the number dropped for
+    lack of it), each with the depth image associated to it (if any)."""
     rgb_path, depth_path = root / "rgb.txt", root / "depth.txt"
     rgb_rows = read_list(rgb_path, 2)
     rgb_t = _stamps(rgb_path, rgb_rows)
     if use_depth and depth_path.is_file():
         depth_rows = read_list(depth_path, 2)
-        depth_t = _stamps(depth_path, depth_rows)
-        pairs = dict(associate(rgb_t, depth_t, max_difference, depth_offset))
+        pairs = dict(associate(rgb_t, _stamps(depth_path, depth_rows), max_difference, depth_offset))
     else:
         depth_rows, pairs = [], {}
     ts, pos, quat = read_groundtruth(root / "groundtruth.txt")
-
     frames, dropped = [], 0
     for i in np.argsort(rgb_t, kind="stable"):
         line, tok = rgb_rows[i]
@@ -259,44 +287,30 @@ def read(
             if not dpath.is_file():
                 raise SceneError(f"{dpath}: depth listed in depth.txt (line {dline}) but absent")
         C, q = pose
-        Rc = quat_to_rotmat(q)  # camera-to-world rotation
-        R = Rc.T
+        R = quat_to_rotmat(q).T  # groundtruth.txt holds the camera-to-world rotation
         frames.append(Frame(name=tok[1], image_path=img, camera=native, R=R, t=-R @ C, depth_path=dpath,
                             depth_scale=depth_scale, native=native, distortion=dist))
     if dropped:
         log.info("%s: %d rgb frames without ground truth within %.3f s dropped", root, dropped, max_difference)
     if not frames:
         raise SceneError(f"{root}: no rgb frame has ground truth within {max_difference} s")
-    frames = frames[:: max(1, int(stride))]
+    return frames, dropped
 
-    test = root / "test.txt"
-    if test.is_file():
-        by = {}
-        for f in frames:
-            by[f.name] = f
-            by.setdefault(Path(f.name).name, f)
-        qids = set()
-        for i, line in enumerate(test.read_text(errors="replace").splitlines(), start=1):
-            n = line.strip()
-            if not n or n.startswith("#"):
-                continue
-            if n not in by:
-                raise SceneError(f"{test}:{i}: {n} is not an associated rgb frame")
-            qids.add(id(by[n]))
-        split = "test.txt"
-    else:
+
+def _query_ids(test: Path, frames: list[Frame], test_every: int, test_offset: int) -> tuple[set[int], str]:
+    """(ids of the query frames, split description): the frames ``test`` names (rgb
+    paths or base names) when it exists, else every ``test_every``-th from ``test_offset``."""
+    if not test.is_file():
         k = int(test_every) if test_every else 0
-        qids = {id(f) for f in frames[int(test_offset)::k]} if k else set()
-        split = f"every {k}-th frame from index {test_offset}" if k else "none"
-    mapping = [f for f in frames if id(f) not in qids]
-    queries = [f for f in frames if id(f) in qids]
-    if not mapping:
-        raise SceneError(f"{root}: no mapping frames after the query split")
-
-    points, colors = backproject_depth(mapping) if use_depth else (np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
-    return Scene(
-        name=root.resolve().name, root=root, mapping=mapping, queries=queries, points=points, colors=colors,
-        units="metres", format="tum",
-        meta={"intrinsics": cam_source, "split": split, "associated": len(frames), "dropped_no_gt": dropped,
-              "points_source": "depth back-projection" if len(points) else "none"},
-    )
+        queries = split_every(frames, k, int(test_offset))[1]
+        return {id(f) for f in queries}, (f"every {k}-th frame from index {test_offset}" if k else "none")
+    by = {}
+    for f in frames:
+        by[f.name] = f
+        by.setdefault(Path(f.name).name, f)
+    qids = set()
+    for i, n in read_name_list(test):
+        if n not in by:
+            raise SceneError(f"{test}:{i}: {n} is not an associated rgb frame")
+        qids.add(id(by[n]))
+    return qids, "test.txt"
