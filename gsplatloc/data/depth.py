@@ -57,27 +57,10 @@ def backproject_depth(
     if stride < 1:
         raise SceneError(f"depth back-projection: stride must be >= 1, got {stride}")
 
-    xyz_parts, rgb_parts, footprints = [], [], []
-    for f in with_depth:
-        depth = f.load_depth()
-        cam = f.camera
-        rows = np.arange(stride // 2, cam.height, stride)
-        cols = np.arange(stride // 2, cam.width, stride)
-        z = depth[np.ix_(rows, cols)]
-        ok = np.isfinite(z) & (z > min_depth)
-        if max_depth is not None:
-            ok &= z <= max_depth
-        if not ok.any():
-            continue
-        vv, uu = np.nonzero(ok)
-        z = z[vv, uu].astype(np.float64)
-        u = cols[uu] + 0.5
-        v = rows[vv] + 0.5
-        xc = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=1)
-        xyz_parts.append(np.einsum("nj,jk->nk", xc - f.t, f.R))  # R^T (x_cam - t) per row (einsum: BLAS is slow for [N,3]@[3,3] here)
-        img = f.load_image()
-        rgb_parts.append(img[rows[vv], cols[uu]])
-        footprints.append(np.median(z) * stride / max(cam.fx, cam.fy))
+    samples = [sm for f in with_depth if (sm := _frame_samples(f, stride, min_depth, max_depth)) is not None]
+    xyz_parts = [sm[0] for sm in samples]
+    rgb_parts = [sm[1] for sm in samples]
+    footprints = [sm[2] for sm in samples]
     if not xyz_parts:
         return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
     xyz = np.concatenate(xyz_parts)
@@ -85,6 +68,31 @@ def backproject_depth(
     if voxel is None:
         voxel = float(np.median(footprints))
     return voxel_downsample(xyz, rgb, voxel, max_points)
+
+
+def _frame_samples(f: Frame, stride: int, min_depth: float,
+                   max_depth: Optional[float]) -> Optional[tuple[np.ndarray, np.ndarray, float]]:
+    """Every ``stride``-th pixel of ``f`` with a valid depth, back-projected: (world
+    points [N,3] float64, colours [N,3] uint8, footprint of one sample at the median
+    depth), or None when no sampled pixel has a depth in (min_depth, max_depth]."""
+    depth = f.load_depth()
+    cam = f.camera
+    rows = np.arange(stride // 2, cam.height, stride)
+    cols = np.arange(stride // 2, cam.width, stride)
+    z = depth[np.ix_(rows, cols)]
+    ok = np.isfinite(z) & (z > min_depth)
+    if max_depth is not None:
+        ok &= z <= max_depth
+    if not ok.any():
+        return None
+    vv, uu = np.nonzero(ok)
+    z = z[vv, uu].astype(np.float64)
+    u = cols[uu] + 0.5
+    v = rows[vv] + 0.5
+    xc = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=1)
+    xyz = np.einsum("nj,jk->nk", xc - f.t, f.R)  # R^T (x_cam - t) per row (einsum: BLAS is slow for [N,3]@[3,3] here)
+    rgb = f.load_image()[rows[vv], cols[uu]]
+    return xyz, rgb, float(np.median(z) * stride / max(cam.fx, cam.fy))
 
 
 def voxel_downsample(

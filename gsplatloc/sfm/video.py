@@ -68,8 +68,7 @@ def extract_frames(
     ``out_dir/skipped_frames.txt`` (frame index and the sharpness ratio), so nothing
     is dropped silently.
     """
-    video = Path(video)
-    out_dir = Path(out_dir)
+    video, out_dir = Path(video), Path(out_dir)
     if not video.is_file():
         raise SceneError(f"{video}: video not found")
     if not (fps > 0 and math.isfinite(fps)):
@@ -85,61 +84,85 @@ def extract_frames(
         log.warning("%s: the video reports no frame rate; assuming 30 fps", video)
     step = max(1.0, native / fps)  # frames per slot
     out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        slots = _sharpest_per_slot(cap, step, out_dir, max_frames)
+    finally:
+        cap.release()
+    if not slots.written:
+        raise SceneError(f"{video}: no frame could be decoded")
+    keep, ratios = blur_keep(np.array([s for _, s in slots.best]), blur_threshold, window)
+    skipped = [(slots.best[i][0], ratios[i]) for i in np.nonzero(~keep)[0]]
+    for i in np.nonzero(~keep)[0]:
+        slots.written[i].unlink(missing_ok=True)
+    (out_dir / "skipped_frames.txt").write_text(
+        "# frame index, sharpness / neighbours' median (skipped below %.2f)\n" % blur_threshold
+        + "".join(f"{fi} {r:.3f}\n" for fi, r in skipped))
+    kept = [p for p, k in zip(slots.written, keep) if k]
+    if progress:
+        print(f"video: {slots.num_frames} frames at {native:.2f} fps -> {len(slots.best)} slots of {step:.1f} frames, "
+              f"{len(kept)} kept, {len(skipped)} skipped as blurry"
+              + (f" ({', '.join(str(f) for f, _ in skipped[:8])}{', ...' if len(skipped) > 8 else ''})"
+                 if skipped else ""), flush=True)
+    return kept
 
-    # pass over the video: keep the sharpest frame of each slot
-    best: list[tuple[int, float]] = []  # (frame index, sharpness) per slot
-    written: list[Path] = []
-    cur_slot, cur_idx, cur_score, cur_img = -1, -1, -1.0, None
 
-    def flush() -> None:
-        if cur_img is None:
+class _Slots:
+    """The sharpest frame of each slot, written as it closes: ``best`` (frame index,
+    sharpness) and ``written`` (path) per slot, ``num_frames`` decoded."""
+
+    def __init__(self, out_dir: Path):
+        self.out_dir = out_dir
+        self.best: list[tuple[int, float]] = []
+        self.written: list[Path] = []
+        self.num_frames = 0
+        self.slot, self.idx, self.score, self.img = -1, -1, -1.0, None
+
+    def close_slot(self) -> None:
+        """Write the current slot's sharpest frame (if any)."""
+        if self.img is None:
             return
-        path = out_dir / f"frame_{cur_idx:06d}.jpg"
-        if not cv2.imwrite(str(path), cur_img, [cv2.IMWRITE_JPEG_QUALITY, 95]):
+        path = self.out_dir / f"frame_{self.idx:06d}.jpg"
+        if not cv2.imwrite(str(path), self.img, [cv2.IMWRITE_JPEG_QUALITY, 95]):
             raise SceneError(f"{path}: could not write the frame")
-        best.append((cur_idx, cur_score))
-        written.append(path)
+        self.best.append((self.idx, self.score))
+        self.written.append(path)
 
+
+def _sharpest_per_slot(cap, step: float, out_dir: Path, max_frames: Optional[int]) -> _Slots:
+    """One pass over ``cap``: frame i is in slot floor(i / step); each slot's sharpest
+    frame is written to ``out_dir``; stops after ``max_frames`` slots."""
+    slots = _Slots(out_dir)
     idx = 0
     while True:
         ok, frame = cap.read()
         if not ok:
             break
         slot = int(idx // step)
-        if slot != cur_slot:
-            flush()
-            if max_frames is not None and len(written) >= max_frames:
-                cur_img = None
+        if slot != slots.slot:
+            slots.close_slot()
+            if max_frames is not None and len(slots.written) >= max_frames:
+                slots.img = None
                 break
-            cur_slot, cur_idx, cur_score, cur_img = slot, -1, -1.0, None
+            slots.slot, slots.idx, slots.score, slots.img = slot, -1, -1.0, None
         s = sharpness(frame)
-        if s > cur_score:
-            cur_idx, cur_score, cur_img = idx, s, frame
+        if s > slots.score:
+            slots.idx, slots.score, slots.img = idx, s, frame
         idx += 1
-    flush()
-    cap.release()
-    if not written:
-        raise SceneError(f"{video}: no frame could be decoded")
+    slots.close_slot()
+    slots.num_frames = idx
+    return slots
 
-    scores = np.array([s for _, s in best])
-    keep = np.ones(len(best), bool)
-    ratios = np.ones(len(best))
-    if blur_threshold > 0 and len(best) > 2:
-        for i in range(len(best)):
+
+def blur_keep(scores: np.ndarray, blur_threshold: float, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """(keep [N] bool, ratio [N]) for slot sharpness ``scores`` [N]: ratio = score / median
+    of the ``window`` neighbours on each side (1 when undefined); kept when ratio >=
+    ``blur_threshold`` (all kept for threshold 0 or at most 2 slots)."""
+    keep = np.ones(len(scores), bool)
+    ratios = np.ones(len(scores))
+    if blur_threshold > 0 and len(scores) > 2:
+        for i in range(len(scores)):
             nb = np.r_[scores[max(0, i - window):i], scores[i + 1:i + 1 + window]]
             med = float(np.median(nb)) if nb.size else 0.0
             ratios[i] = scores[i] / med if med > 0 else 1.0
             keep[i] = ratios[i] >= blur_threshold
-    skipped = [(best[i][0], ratios[i]) for i in np.nonzero(~keep)[0]]
-    for i in np.nonzero(~keep)[0]:
-        written[i].unlink(missing_ok=True)
-    (out_dir / "skipped_frames.txt").write_text(
-        "# frame index, sharpness / neighbours' median (skipped below %.2f)\n" % blur_threshold
-        + "".join(f"{fi} {r:.3f}\n" for fi, r in skipped))
-    kept = [p for p, k in zip(written, keep) if k]
-    if progress:
-        print(f"video: {idx} frames at {native:.2f} fps -> {len(best)} slots of {step:.1f} frames, "
-              f"{len(kept)} kept, {len(skipped)} skipped as blurry"
-              + (f" ({', '.join(str(f) for f, _ in skipped[:8])}{', ...' if len(skipped) > 8 else ''})"
-                 if skipped else ""), flush=True)
-    return kept
+    return keep, ratios

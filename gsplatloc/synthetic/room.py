@@ -139,8 +139,22 @@ def make_room(seed: int = 0, size: Sequence[float] = (5.0, 4.0, 2.6), furniture:
     atlas = _atlas(keys)
     walls = [str(k) for k in rng.permutation(WALL_TEXTURES)]
     box_tex = [str(k) for k in rng.permutation(BOX_TEXTURES)]
+    boxes = _place_boxes(rng, size, box_tex)  # always drawn, so the textures below do not depend on furniture
+    if not furniture:
+        boxes = []
+    faces = _Faces(keys)
+    faces.add_room(size, walls)
+    for bi, b in enumerate(boxes):
+        faces.add_box(bi, b)
+    uv, texel, mult = _texture_maps(faces, atlas, rng)
+    return Room(size, tuple(boxes), int(seed), tuple(faces.names), np.array(faces.normals), uv, texel,
+                np.array(faces.texs, np.int64), mult, atlas)
 
-    sx, sy, sz = size
+
+def _place_boxes(rng: np.random.Generator, size: tuple, box_tex: list[str]) -> list[Box]:
+    """The _LAYOUT boxes jittered by ``rng`` in a room of ``size`` (sx, sy, sz): inside the
+    room 2 cm from the walls, stacked boxes kept on the box below."""
+    sx, sy, _ = size
     boxes: list[Box] = []
     for i, spec in enumerate(_LAYOUT):
         bs = np.asarray(spec["s"]) * rng.uniform(0.9, 1.1, 3)
@@ -163,37 +177,54 @@ def make_room(seed: int = 0, size: Sequence[float] = (5.0, 4.0, 2.6), furniture:
             c = np.asarray(base.center) + base.rot[:2, :2] @ loc
         boxes.append(Box((float(c[0]), float(c[1])), tuple(float(v) for v in bs), float(z0), float(yaw),
                          box_tex[i % len(box_tex)]))
-    if not furniture:
-        boxes = []
+    return boxes
 
-    names, normals, origins, axes_u, axes_v, extents, texs = [], [], [], [], [], [], []
-    up = np.array([0.0, 0.0, 1.0])
 
-    def add(name, n, o, au, av, ext, key):
-        names.append(name)
-        normals.append(n)
-        origins.append(o)
-        axes_u.append(au)
-        axes_v.append(av)
-        extents.append(ext)
-        texs.append(keys.index(key))
+_UP = np.array([0.0, 0.0, 1.0])
 
-    def wall_axes(n):
-        au = np.cross(-n, up)  # left-to-right for a viewer facing the face
-        return au / np.linalg.norm(au), -up
 
-    add("floor", up, np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), (sx, sy), FLOOR_TEXTURE)
-    add("ceiling", -up, np.array([0, 0, sz]), np.array([1.0, 0, 0]), np.array([0, -1.0, 0]), (sx, sy),
-        CEILING_TEXTURE)
-    for name, n, o, length, key in (
-        ("wall_x0", np.array([1.0, 0, 0]), np.array([0, 0, sz]), sy, walls[0]),
-        ("wall_x1", np.array([-1.0, 0, 0]), np.array([sx, 0, sz]), sy, walls[1]),
-        ("wall_y0", np.array([0, 1.0, 0]), np.array([0, 0, sz]), sx, walls[2]),
-        ("wall_y1", np.array([0, -1.0, 0]), np.array([0, sy, sz]), sx, walls[3]),
-    ):
-        au, av = wall_axes(n)
-        add(name, n, o, au, av, (length, sz), key)
-    for bi, b in enumerate(boxes):
+def _wall_axes(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) texture axes [3] of a vertical face with normal ``n``: u left to right for a
+    viewer facing it, v downwards."""
+    au = np.cross(-n, _UP)
+    return au / np.linalg.norm(au), -_UP
+
+
+class _Faces:
+    """The face table being built: per face a name, normal [3], origin [3], texture axes
+    u, v [3], extent (width, height) in metres and atlas index."""
+
+    def __init__(self, keys: tuple):
+        self.keys = keys
+        self.names, self.normals, self.origins, self.axes_u, self.axes_v, self.extents, self.texs = \
+            [], [], [], [], [], [], []
+
+    def add(self, name, n, o, au, av, ext, key) -> None:
+        self.names.append(name)
+        self.normals.append(n)
+        self.origins.append(o)
+        self.axes_u.append(au)
+        self.axes_v.append(av)
+        self.extents.append(ext)
+        self.texs.append(self.keys.index(key))
+
+    def add_room(self, size: tuple, walls: list[str]) -> None:
+        """Faces 0..5: floor, ceiling and the four walls (textures ``walls[0..3]``)."""
+        sx, sy, sz = size
+        self.add("floor", _UP, np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), (sx, sy), FLOOR_TEXTURE)
+        self.add("ceiling", -_UP, np.array([0, 0, sz]), np.array([1.0, 0, 0]), np.array([0, -1.0, 0]), (sx, sy),
+                 CEILING_TEXTURE)
+        for name, n, o, length, key in (
+            ("wall_x0", np.array([1.0, 0, 0]), np.array([0, 0, sz]), sy, walls[0]),
+            ("wall_x1", np.array([-1.0, 0, 0]), np.array([sx, 0, sz]), sy, walls[1]),
+            ("wall_y0", np.array([0, 1.0, 0]), np.array([0, 0, sz]), sx, walls[2]),
+            ("wall_y1", np.array([0, -1.0, 0]), np.array([0, sy, sz]), sx, walls[3]),
+        ):
+            au, av = _wall_axes(n)
+            self.add(name, n, o, au, av, (length, sz), key)
+
+    def add_box(self, bi: int, b: Box) -> None:
+        """The six faces of box ``bi``: -x, +x, -y, +y, -z, +z in its own axes."""
         Rb, h, c3 = b.rot, b.half, b.center3
         for k in range(6):
             ax, sgn = k // 2, (1.0 if k % 2 else -1.0)
@@ -203,17 +234,21 @@ def make_room(seed: int = 0, size: Sequence[float] = (5.0, 4.0, 2.6), furniture:
                 au, av = Rb[:, 0], Rb[:, 1] * (-sgn)
                 ext = (b.size[0], b.size[1])
             else:
-                au, av = wall_axes(n)
+                au, av = _wall_axes(n)
                 ext = (b.size[1 - ax], b.size[2])
-            add(f"box{bi}_{'-+'[k % 2]}{'xyz'[ax]}", n, o, au, av, ext, b.texture)
+            self.add(f"box{bi}_{'-+'[k % 2]}{'xyz'[ax]}", n, o, au, av, ext, b.texture)
 
-    F = len(names)
+
+def _texture_maps(faces: _Faces, atlas: _Atlas, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Texture placement per face, drawn from ``rng``: uv [F,2,4] (world point -> level-0
+    texel), texel [F] (metres per texel), mult [F,3] (shading)."""
+    F = len(faces.names)
     uv = np.zeros((F, 2, 4))
     texel = np.zeros(F)
     mult = np.zeros((F, 3))
     for f in range(F):
-        tw, th = atlas.base_size[texs[f]]
-        ew, eh = extents[f]
+        tw, th = atlas.base_size[faces.texs[f]]
+        ew, eh = faces.extents[f]
         if f < 2:  # floor, ceiling: 1.6 copies across (one mirrored period > the face)
             tx = max(ew / tw, eh / th) / 1.6 * rng.uniform(1.0, 1.1)
             off = rng.uniform(0, 2, 2) * np.array([tw, th])
@@ -225,13 +260,12 @@ def make_room(seed: int = 0, size: Sequence[float] = (5.0, 4.0, 2.6), furniture:
             # (the face's origin is its centre)
             off = np.array([rng.uniform(0, tw - ew / tx), rng.uniform(0, th - eh / tx)])
             off += np.array([ew, eh]) / (2 * tx)
-        for r, a in enumerate((axes_u[f], axes_v[f])):
+        for r, a in enumerate((faces.axes_u[f], faces.axes_v[f])):
             uv[f, r, :3] = a / tx
-            uv[f, r, 3] = off[r] - np.dot(origins[f], a) / tx
+            uv[f, r, 3] = off[r] - np.dot(faces.origins[f], a) / tx
         texel[f] = tx
-        mult[f] = _shade(normals[f])
-    return Room(size, tuple(boxes), int(seed), tuple(names), np.array(normals), uv, texel,
-                np.array(texs, np.int64), mult, atlas)
+        mult[f] = _shade(faces.normals[f])
+    return uv, texel, mult
 
 
 def _hit_box(bi: int, b: Box, C: np.ndarray, D: tuple, best_t: np.ndarray, best_f: np.ndarray) -> None:
