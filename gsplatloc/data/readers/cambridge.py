@@ -42,7 +42,8 @@ from ...errors import SceneError
 from ...geometry import quat_to_rotmat
 from ..imageio import image_size
 from ..scene import Camera, Distortion, Frame, Scene
-from .common import UNDISTORT_MODES, UndistortMode, check_choice, distorted_pinhole, no_points, scene_folder
+from .common import (UNDISTORT_MODES, UndistortMode, check_choice, distorted_pinhole, first_duplicate, no_points,
+                     scene_folder)
 
 log = logging.getLogger(__name__)
 
@@ -267,9 +268,8 @@ def read(
     queries = frames_of("dataset_test.txt")
     if not mapping:
         raise SceneError(f"{root}: no mapping frames (dataset_train.txt is missing or empty)")
-    names = [f.name for f in mapping + queries]
-    if len(set(names)) != len(names):
-        dup = next(n for n in names if names.count(n) > 1)
+    dup = first_duplicate([f.name for f in mapping + queries])
+    if dup is not None:
         raise SceneError(f"{root}: image {dup} is listed twice (train and test?)")
     meta = {"intrinsics": size_note + (f"; scale {scale:.4g}" if scale != 1.0 else ""),
             "radial": "undistorted at load" if undistort else "ignored"}

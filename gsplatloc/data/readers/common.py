@@ -41,6 +41,16 @@ def split_every(frames: Sequence[T], every: Optional[int], start: int = 0) -> tu
     return [f for f in frames if id(f) not in q], queries
 
 
+def first_duplicate(names: Sequence[str]) -> Optional[str]:
+    """The first name that occurs more than once, None when all are distinct."""
+    seen: set[str] = set()
+    for n in names:
+        if n in seen:
+            return n
+        seen.add(n)
+    return None
+
+
 def read_name_list(path: Path) -> list[tuple[int, str]]:
     """(line number, name) of each non-blank, non-comment (#) line of a text file."""
     out = []

@@ -51,7 +51,8 @@ from ...errors import SceneError
 from ...geometry import is_rotation, opengl_c2w_to_w2c, orthonormalize
 from ..imageio import image_size
 from ..scene import Camera, Frame, Scene
-from .common import UNDISTORT_MODES, UndistortMode, check_choice, distorted_pinhole, scene_folder, split_every
+from .common import (UNDISTORT_MODES, UndistortMode, check_choice, distorted_pinhole, first_duplicate, scene_folder,
+                     split_every)
 
 log = logging.getLogger(__name__)
 
@@ -295,9 +296,8 @@ def read(
         queries, split = [], "none"
     if not mapping:
         raise SceneError(f"{main_json}: no mapping frames")
-    names = [f.name for f in mapping + queries]
-    if len(set(names)) != len(names):
-        dup = next(n for n in names if names.count(n) > 1)
+    dup = first_duplicate([f.name for f in mapping + queries])
+    if dup is not None:
         raise SceneError(f"{root}: image {dup} appears in two transforms files")
 
     ply = meta_json.get("ply_file_path")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import inspect
 
 import numpy as np
-
 import pytest
 
 from gsplatloc.errors import SceneError
