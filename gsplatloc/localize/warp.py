@@ -204,13 +204,14 @@ def _residuals(level: _Level, Rrel: torch.Tensor, trel: torch.Tensor, ab: torch.
     s = _sample(level.query, uv, level.width, level.height)  # [M, 3C]
     Iq, gx, gy = s[:, :C], s[:, C:2 * C], s[:, 2 * C:]
     gain = torch.exp(ab[0])
-    pred = gain * level.ref[ok] + ab[1]
+    scaled = gain * level.ref[ok]
+    pred = scaled + ab[1]
     r = Iq - pred  # [M,C]
     if not jacobian:
         return r, None, ok
     duv = _projection_jacobian(Xq[ok], zi[ok], fx, fy)  # [M,2,6]
     J = gx[:, :, None] * duv[:, None, 0, :] + gy[:, :, None] * duv[:, None, 1, :]  # [M,C,6]
-    Jab = torch.stack([-pred, -torch.ones_like(pred)], -1)  # d r / d(log gain, bias)
+    Jab = torch.stack([-scaled, -torch.ones_like(pred)], -1)  # d r / d(log gain, bias): -gain ref, -1
     return r, torch.cat([J, Jab], -1), ok
 
 
