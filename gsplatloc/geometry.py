@@ -124,6 +124,25 @@ def resize_intrinsics(K: np.ndarray, width: int, height: int, new_width: int, ne
     return K
 
 
+def rot90_camera(K: np.ndarray, width: int, height: int, k: int = 1) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """The camera of an image turned by ``k`` quarter turns counter-clockwise
+    (``np.rot90(image, k)``): (K' [3,3], Rr [3,3], width', height').
+
+    A point seen at camera coordinates X by the original camera is at Rr X in the turned
+    one, so a world-to-camera pose (R, t) of the original becomes (Rr R, Rr t), and a pose
+    found for the turned image maps back as (Rr^T R', Rr^T t'). Exact in the COLMAP pixel
+    convention: one CCW turn sends the point (u, v) to (v, width - u)."""
+    K = np.array(K, dtype=np.float64)
+    Rr = np.eye(3)
+    one = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    for _ in range(int(k) % 4):
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        K = intrinsics_matrix(fy, fx, cy, width - cx)
+        width, height = height, width
+        Rr = one @ Rr
+    return K, Rr, int(width), int(height)
+
+
 def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Project world points [P,3] -> pixels [P,2] and camera depth z [P]."""
     Xc = np.asarray(points, dtype=np.float64) @ np.asarray(R).T + np.asarray(t)

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from ..errors import GsplatlocError
 from ..features import get_extractor, image_to_tensor
-from ..geometry import camera_center, resize_intrinsics, rotation_angle_deg, rotmat_to_quat
+from ..geometry import camera_center, resize_intrinsics, rot90_camera, rotation_angle_deg, rotmat_to_quat
 from ..mapping.gaussians import GaussianMap
 from ..util import resolve_device
 from ..util.config import ConfigError, check_config
@@ -41,6 +41,22 @@ NCC_DROP_TOLERANCE = 0.02
 MIN_VALID_PIXELS = 50
 #: smallest side of a downscaled query (warp, max_side) and of a low-resolution render
 MIN_QUERY_SIDE, MIN_RENDER_SIDE = 32, 16
+#: local grey-level deviation below which a query pixel counts as blank (half a grey level)
+CONTENT_MIN_STD = 0.5 / 255.0
+#: quarter turns (counter-clockwise) of the query tried by the roll search
+ROLL_QUARTER_TURNS = (1, 2, 3)
+
+
+def query_content_mask(grey: torch.Tensor, window: int = 5, min_std: float = CONTENT_MIN_STD) -> torch.Tensor:
+    """[H,W] bool: pixels whose ``window`` x ``window`` neighbourhood in the grey image
+    [H,W] (0..1) varies by more than ``min_std``; flat fills (constant grey of a truncated
+    decode, saturated or black areas) are False."""
+    x = grey[None, None].float()
+    pad = window // 2
+    xp = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    mean = F.avg_pool2d(xp, window, stride=1)
+    var = (F.avg_pool2d(xp * xp, window, stride=1) - mean * mean).clamp_min(0)
+    return (var.sqrt() > min_std)[0, 0]
 
 
 @dataclass
@@ -83,6 +99,9 @@ class LocalizerConfig:
     # sharpest there): None = the map's training render side; measured on the generated
     # room (map trained at 320 px): 0.59 cm median at 320 px vs. 0.93 cm at 640 px
     warp_max_side: Optional[int] = None
+    # when Coarse fails on the upright query, try it turned by 90/180/270 degrees (XFeat is
+    # not rotation invariant; a phone held in portrait); needs verification (verify_ncc)
+    roll_search: bool = True
     backend: str = "auto"  # render backend, see gsplatloc.render.resolve_backend
 
     def __post_init__(self) -> None:
@@ -257,7 +276,9 @@ class Localizer:
         timer.add("render", t0)
         q = torch.from_numpy(cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)).float().mean(-1) / 255.0
         r = out.rgb.clamp(0, 1).mean(-1).cpu()
-        valid = out.alpha.cpu() > 0.5
+        # only where the render covers the view AND the query has content: a blank part of
+        # the query (a grey-filled partial decode, a lens cap) must not take part at all
+        valid = (out.alpha.cpu() > 0.5) & query_content_mask(q)
         if int(valid.sum()) < MIN_VALID_PIXELS:
             return -1.0
         a = q[valid] - q[valid].mean()
@@ -383,7 +404,10 @@ class Localizer:
                           record: bool = False) -> dict[str, LocalizationResult]:
         """Several variants of one query sharing the keypoints and the coarse stage.
 
-        Each result's timing counts the shared stages as if the variant ran alone.
+        Each result's timing counts the shared stages as if the variant ran alone. When
+        the upright query fails Coarse (or its verification) and ``roll_search`` is on,
+        the query turned by 90, 180 and 270 degrees is tried (a phone held sideways);
+        the verified best wins, and every pose returned is for the image as given.
         """
         for v in variants:
             if v not in VARIANTS:
@@ -392,53 +416,107 @@ class Localizer:
         t_start = time.perf_counter()
         diag: dict = {}
         image, K, _ = self._prepare(image, K, self.config.max_side)
-        H, W = image.shape[:2]
-        query = image_to_tensor(image, self.device)
-        need_kp = prior is None or "fine" in variants
-        t0 = time.perf_counter()
-        kp = self.extractor.keypoints(query, self.config.top_k) if need_kp else None
-        timer.add("features", t0)
-        if kp is not None:
-            diag["num_keypoints"] = len(kp)
-        n_inl = 0
+        q = _Query(image, K, image_to_tensor(image, self.device))
+        if prior is None or "fine" in variants:
+            self._keypoints(q, timer, diag)
         if prior is None:
-            if len(kp) < self.config.pnp.min_inliers:
-                fail = self._fail(name, f"too few keypoints ({len(kp)})", timer, t_start, diag)
+            found = self._coarse_stage(q, timer, diag)
+            if isinstance(found, str) and self.config.roll_search and self.config.verify_ncc is not None:
+                rolled = self._roll_search(q, timer, diag)
+                if rolled is not None:
+                    q, found = rolled
+            if isinstance(found, str):
+                fail = self._fail(name, found, timer, t_start, diag, diag.get("num_inliers", 0))
                 return {v: dataclasses.replace(fail, timing=dict(fail.timing)) for v in variants}
-            res, ncc = self.coarse(kp, K, W, H, timer, diag, image=image)
-            if not res.success:
-                fail = self._fail(name, res.reason, timer, t_start, diag, res.num_inliers)
-                return {v: dataclasses.replace(fail, timing=dict(fail.timing)) for v in variants}
-            R0, t0_, n_inl = res.R, res.t, res.num_inliers
-            thr = self.config.verify_ncc
-            if thr is not None:
-                diag["verify_ncc"] = ncc
-                if ncc < thr:
-                    fail = self._fail(name, f"pose failed photometric verification (NCC {ncc:.2f} < {thr})", timer,
-                                      t_start, diag, n_inl)
-                    return {v: dataclasses.replace(fail, timing=dict(fail.timing)) for v in variants}
+            R0, t0_, n_inl = found
         else:
             R0 = np.asarray(prior[0], dtype=np.float64)
             t0_ = np.asarray(prior[1], dtype=np.float64)
-        diag["coarse_pose"] = (R0.copy(), t0_.copy())
-        shared = dict(timer.t)
-        shared_elapsed = time.perf_counter() - t_start
-        out = {}
-        for v in variants:
-            tv = _Timer(self.device)
-            tv.t = dict(shared)
-            d = dict(diag)
-            t_v = time.perf_counter()
-            R, t, n = R0, t0_, n_inl
-            if v == "fine" and kp is not None and len(kp) >= self.config.pnp.min_inliers:
-                R, t, n = self.fine(kp, R, t, K, W, H, tv, d, image=image)
-                d["fine_pose"] = (R.copy(), t.copy())
-            if v in ("base", "fine"):
-                geo = d.get("fine_matches") if v == "fine" and self.config.fine_geometric else None
-                R, t = self.warp(query.permute(1, 2, 0), R, t, K, W, H, tv, d, record=record, geo=geo)
-            tv.t["total"] = shared_elapsed + (time.perf_counter() - t_v)
-            if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-                out[v] = LocalizationResult(name, False, None, None, n, tv.t, d, "non-finite pose")
-            else:
-                out[v] = LocalizationResult(name, True, R, t, n, tv.t, d)
-        return out
+            n_inl = 0
+        diag["coarse_pose"] = q.unroll(R0, t0_)
+        shared, shared_elapsed = dict(timer.t), time.perf_counter() - t_start
+        return {v: self._variant(v, q, R0, t0_, n_inl, shared, shared_elapsed, dict(diag), name, record)
+                for v in variants}
+
+    def _keypoints(self, q: "_Query", timer: _Timer, diag: dict) -> None:
+        t0 = time.perf_counter()
+        q.kp = self.extractor.keypoints(q.tensor, self.config.top_k)
+        timer.add("features", t0)
+        diag["num_keypoints"] = len(q.kp)
+
+    def _coarse_stage(self, q: "_Query", timer: _Timer, diag: dict):
+        """Coarse + verification of the query as it is: (R, t, inliers), or the reason
+        (a string) it failed."""
+        if len(q.kp) < self.config.pnp.min_inliers:
+            return f"too few keypoints ({len(q.kp)})"
+        H, W = q.image.shape[:2]
+        res, ncc = self.coarse(q.kp, q.K, W, H, timer, diag, image=q.image)
+        if not res.success:
+            return res.reason
+        thr = self.config.verify_ncc
+        if thr is not None:
+            diag["verify_ncc"] = ncc
+            if ncc < thr:
+                return f"pose failed photometric verification (NCC {ncc:.2f} < {thr})"
+        return res.R, res.t, res.num_inliers
+
+    def _roll_search(self, q: "_Query", timer: _Timer, diag: dict):
+        """Coarse on the query turned by 1, 2 and 3 quarter turns; the verified best as
+        (turned query, (R, t, inliers) in its frame), or None. ``diag`` gets the winner's
+        diagnostics and ``roll_tried`` = [(turns, NCC or reason)]."""
+        best, tried = None, []
+        for k in ROLL_QUARTER_TURNS:
+            img = np.ascontiguousarray(np.rot90(q.image, k))
+            Kr, Rr, _, _ = rot90_camera(q.K, q.image.shape[1], q.image.shape[0], k)
+            qr = _Query(img, Kr, image_to_tensor(img, self.device), roll=k, Rr=Rr)
+            d: dict = {}
+            self._keypoints(qr, timer, d)
+            found = self._coarse_stage(qr, timer, d)
+            tried.append((k, found if isinstance(found, str) else round(d["verify_ncc"], 4)))
+            if not isinstance(found, str) and (best is None or d["verify_ncc"] > best[2]["verify_ncc"]):
+                best = (qr, found, d)
+        diag["roll_tried"] = tried
+        if best is None:
+            return None
+        diag.update(best[2])
+        diag["roll_quarter_turns"] = best[0].roll
+        return best[0], best[1]
+
+    def _variant(self, v: str, q: "_Query", R, t, n, shared: dict, shared_elapsed: float, d: dict, name: str,
+                 record: bool) -> LocalizationResult:
+        """One variant from the shared coarse pose (R, t) in the (possibly turned) query's frame."""
+        tv = _Timer(self.device)
+        tv.t = dict(shared)
+        t_v = time.perf_counter()
+        H, W = q.image.shape[:2]
+        if v == "fine" and q.kp is not None and len(q.kp) >= self.config.pnp.min_inliers:
+            R, t, n = self.fine(q.kp, R, t, q.K, W, H, tv, d, image=q.image)
+            d["fine_pose"] = q.unroll(R, t)
+        if v in ("base", "fine"):
+            geo = d.get("fine_matches") if v == "fine" and self.config.fine_geometric else None
+            R, t = self.warp(q.tensor.permute(1, 2, 0), R, t, q.K, W, H, tv, d, record=record, geo=geo)
+        tv.t["total"] = shared_elapsed + (time.perf_counter() - t_v)
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            return LocalizationResult(name, False, None, None, n, tv.t, d, "non-finite pose")
+        R, t = q.unroll(R, t)
+        return LocalizationResult(name, True, R, t, n, tv.t, d)
+
+
+@dataclass
+class _Query:
+    """A prepared query: RGB uint8 [H,W,3], K [3,3], the image as a float tensor
+    [3,H,W], its keypoints, and the quarter turns ``roll`` applied to the image as given
+    (camera rotation ``Rr``: poses of the turned image map back by Rr^T)."""
+
+    image: np.ndarray
+    K: np.ndarray
+    tensor: torch.Tensor
+    roll: int = 0
+    Rr: np.ndarray = field(default_factory=lambda: np.eye(3))
+    kp: object = None
+
+    def unroll(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A pose of the turned image as a pose of the image as given (copies)."""
+        if not self.roll:
+            return np.array(R, dtype=np.float64), np.array(t, dtype=np.float64)
+        return self.Rr.T @ R, self.Rr.T @ t

@@ -20,7 +20,27 @@ from ..errors import MapError
 from ..util import atomic_path, dumps_json
 from ..util.constants import SH_C0
 
+#: version of the map files written here; older versions load (see ``_MIGRATIONS``),
+#: newer ones are refused with a message naming both (docs/formats.md)
 FORMAT_VERSION = 1
+#: version -> function upgrading a map.json dict of that version to the next one
+_MIGRATIONS: dict = {}
+
+
+def check_format_version(meta: dict, where: Path) -> dict:
+    """``meta`` (a map.json) upgraded to :data:`FORMAT_VERSION`; MapError for a newer
+    or invalid version. A map.json without the key is version 1 (the first release)."""
+    ver = meta.get("format_version", 1)
+    if isinstance(ver, bool) or not isinstance(ver, int) or ver < 1:
+        raise MapError(f"{where}: invalid format_version {ver!r} (expected an integer >= 1)")
+    if ver > FORMAT_VERSION:
+        raise MapError(f"{where}: map format version {ver} is newer than this gsplatloc reads "
+                       f"(version {FORMAT_VERSION}); upgrade gsplatloc or rebuild the map")
+    while ver < FORMAT_VERSION:
+        meta = _MIGRATIONS[ver](dict(meta))
+        ver += 1
+        meta["format_version"] = ver
+    return {**meta, "format_version": ver}
 
 
 def rgb_to_sh_dc(rgb: torch.Tensor) -> torch.Tensor:
@@ -205,6 +225,7 @@ class GaussianMap:
                 raise MapError(f"{js}: corrupt map.json ({e})") from None
             if not isinstance(meta, dict):
                 raise MapError(f"{js}: corrupt map.json (not an object)")
+            meta = check_format_version(meta, js)
         gm = _read_ply(ply)
         n_json = meta.get("num_gaussians")
         if n_json is not None and int(n_json) != len(gm):
