@@ -68,7 +68,7 @@ import numpy as np
 from ..errors import SceneError
 from ..geometry import orthonormalize
 from ..data.scene import Frame
-from ..data.imageio import image_header
+from ..data.imageio import image_header, read_image
 from ..data.readers.common import UNDISTORT_MODES, UndistortMode, check_choice, reconstruction_points
 from ..data.writer import write_canonical_scene
 from ..util import to_jsonable, write_json
@@ -339,10 +339,13 @@ def _readable_images(job: _Job, img_dir: Path) -> tuple[list[str], dict, list[st
 
 
 def _sfm_images(job: _Job, img_dir: Path, names: list[str], infos: dict, reused: bool) -> Path:
-    """The folder SfM reads: ``img_dir``, or ``work/images`` with copies resized to
-    ``max_side`` when an image is larger (made again unless the model is reused)."""
+    """The folder SfM reads: ``img_dir``, or ``work/images`` with upright copies, resized
+    to ``max_side``, when an image is larger or stored sideways with an EXIF orientation
+    tag (made again unless the model is reused). SfM, the written scene and every later
+    read then see the same upright pixels (docs/conventions.md)."""
     max_side = job.max_side
-    if not (max_side and any(max(infos[n][:2]) > max_side for n in names)):
+    too_large = bool(max_side) and any(max(infos[n][:2]) > max_side for n in names)
+    if not too_large and not any(image_header(img_dir / n).orientation != 1 for n in names):
         return img_dir
     sfm_dir = job.work / "images"
     if not reused or not sfm_dir.is_dir():
@@ -350,7 +353,7 @@ def _sfm_images(job: _Job, img_dir: Path, names: list[str], infos: dict, reused:
         shutil.rmtree(sfm_dir, ignore_errors=True)
         sfm_dir.mkdir(parents=True)
         for n in names:
-            _resize_copy(img_dir / n, sfm_dir / n, int(max_side))
+            _resize_copy(img_dir / n, sfm_dir / n, max_side)
         job.stage["resize"] = time.time() - t
     return sfm_dir
 
@@ -520,18 +523,17 @@ def _patch_scene_json(out: Path, sfm_updates: dict) -> None:
     write_json(meta, sj)
 
 
-def _resize_copy(src: Path, dst: Path, max_side: int) -> None:
-    """``src`` resized so its longer side is at most ``max_side`` (raw pixels, no EXIF
-    rotation, as COLMAP reads them), written to ``dst`` (JPEG quality 95)."""
-    img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)  # no EXIF rotation: COLMAP reads raw pixels too
-    if img is None:
-        raise SceneError(f"{src}: unreadable image")
+def _resize_copy(src: Path, dst: Path, max_side: Optional[int]) -> None:
+    """``src`` upright (EXIF orientation applied, :func:`read_image`) and resized so its
+    longer side is at most ``max_side``, written to ``dst`` without an orientation tag
+    (JPEG quality 95)."""
+    img = read_image(src)
     h, w = img.shape[:2]
-    s = max_side / max(h, w)
+    s = max_side / max(h, w) if max_side else 1.0
     if s < 1.0:
         img = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
     params = [cv2.IMWRITE_JPEG_QUALITY, 95] if dst.suffix.lower() in (".jpg", ".jpeg") else []
-    if not cv2.imwrite(str(dst), img, params):
+    if not cv2.imwrite(str(dst), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), params):
         raise SceneError(f"{dst}: could not write the resized image")
 
 
