@@ -70,9 +70,12 @@ class DensifyStrategy:
     with one param group per tensor, each group named by ``group["name"]``.
     """
 
-    def __init__(self, config: DensifyConfig, scene_extent: float):
+    def __init__(self, config: DensifyConfig, scene_extent: float, generator: Optional[torch.Generator] = None):
         self.cfg = config
         self.extent = float(scene_extent)
+        # a CPU generator for the split samples: the trainer's own, which its checkpoints
+        # save, so that a resumed run splits exactly as an uninterrupted one
+        self.generator = generator
         self.grad_accum: Optional[torch.Tensor] = None  # [N]
         self.count: Optional[torch.Tensor] = None  # [N]
         self.max_radii: Optional[torch.Tensor] = None  # [N]
@@ -164,7 +167,7 @@ class DensifyStrategy:
             scales = params["log_scales"][split].exp()
             R = quat_to_rotmat_torch(params["quats"][split])
             halves = {k: v[split].repeat(2, *([1] * (v.ndim - 1))) for k, v in params.items()}
-            noise = torch.randn(2 * n_split, 3, device=scales.device) * scales.repeat(2, 1)
+            noise = torch.randn(2 * n_split, 3, generator=self.generator).to(scales) * scales.repeat(2, 1)
             halves["means"] = halves["means"] + (R.repeat(2, 1, 1) @ noise[..., None])[..., 0]
             halves["log_scales"] = (scales.repeat(2, 1) / 1.6).log()
             new = {k: torch.cat([new[k], halves[k]]) if new else halves[k] for k in params}

@@ -219,9 +219,9 @@ class Trainer:
         lrs = {"means": cfg.lr_means * extent, "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
                "opacity_logits": cfg.lr_opacity, "sh": cfg.lr_sh, "features": cfg.lr_features}
         self.optimizer = _adam([{"params": [p], "lr": lrs[k], "name": k} for k, p in self.params.items()])
-        self.strategy = DensifyStrategy(cfg.densify, extent)
         self.step = 0
         self.generator = torch.Generator(device="cpu").manual_seed(cfg.seed)
+        self.strategy = DensifyStrategy(cfg.densify, extent, generator=self.generator)
         self.order: list[int] = []
         self.meta = dict(gmap.meta)
         self.log: list[dict] = []
@@ -409,13 +409,7 @@ def build_map(scene: Scene, config: Optional[TrainConfig] = None, out: Optional[
     if out is not None:
         Path(out).mkdir(parents=True, exist_ok=True)
         ckpt = Path(out) / CHECKPOINT
-    state = None
-    if ckpt is not None and resume and ckpt.is_file():
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        if state.get("config") != _config_key(cfg):
-            if progress:
-                tqdm.write(f"{ckpt}: checkpoint was made with other settings; starting afresh")
-            state = None
+    state = _load_checkpoint(ckpt, cfg, progress) if resume else None
     if state is None:
         gm = initial_map(scene, cfg, views, rng)
     else:
@@ -427,6 +421,40 @@ def build_map(scene: Scene, config: Optional[TrainConfig] = None, out: Optional[
         if progress:
             tqdm.write(f"resuming from {ckpt} at step {trainer.step}")
     t_train0 = time.time()
+    _train_loop(trainer, cfg, ckpt, progress)
+    training = _training_meta(cfg, scene, extent, t_feat, time.time() - t_train0)
+    if cfg.evaluate:
+        t1 = time.time()
+        if scene.queries:
+            qviews = prepare_views(scene.queries, cfg, desc="query views", progress=progress)
+            training["query"] = evaluate_views(trainer, qviews)
+        training["train"] = evaluate_views(trainer, views[:: max(1, len(views) // 10)])
+        training["time_s"]["evaluate"] = round(time.time() - t1, 2)
+    gm = trainer.gaussian_map()
+    gm.meta.update({"scene": scene.name, "units": scene.units, "training": training,
+                    "feature_resolution": cfg.feature_max_side})
+    if out is not None:
+        gm.save(out)
+        if ckpt is not None and ckpt.exists():
+            ckpt.unlink()
+    return gm
+
+
+def _load_checkpoint(ckpt: Optional[Path], cfg: TrainConfig, progress: bool) -> Optional[dict]:
+    """The checkpoint's state if there is one made with the same settings, else None."""
+    if ckpt is None or not ckpt.is_file():
+        return None
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    if state.get("config") != _config_key(cfg):
+        if progress:
+            tqdm.write(f"{ckpt}: checkpoint was made with other settings; starting afresh")
+        return None
+    return state
+
+
+def _train_loop(trainer: "Trainer", cfg: TrainConfig, ckpt: Optional[Path], progress: bool) -> None:
+    """Steps up to ``cfg.iterations`` with a progress bar and periodic checkpoints; on
+    Ctrl-C a checkpoint is saved (with ``ckpt``) and the interrupt re-raised."""
     bar = tqdm(total=cfg.iterations, initial=trainer.step, desc="training", disable=not progress, dynamic_ncols=True)
     try:
         while trainer.step < cfg.iterations:
@@ -447,8 +475,11 @@ def build_map(scene: Scene, config: Optional[TrainConfig] = None, out: Optional[
                        "run the same command again to resume")
         raise
     bar.close()
-    t_train = time.time() - t_train0
-    training = {
+
+
+def _training_meta(cfg: TrainConfig, scene: Scene, extent: float, t_feat: float, t_train: float) -> dict:
+    """The ``training`` record of map.json (settings and times; figures added later)."""
+    return {
         "iterations": cfg.iterations, "max_side": cfg.max_side, "feature_max_side": cfg.feature_max_side,
         "feature_loss": cfg.feature_loss, "feature_init": cfg.feature_init, "sh_degree": cfg.sh_degree,
         "depth_weight": cfg.depth_weight, "seed": cfg.seed, "device": cfg.device,
@@ -456,18 +487,3 @@ def build_map(scene: Scene, config: Optional[TrainConfig] = None, out: Optional[
         "time_s": {"xfeat": round(t_feat, 2), "train": round(t_train, 2)},
         "densify": cfg.densify.to_dict(),
     }
-    if cfg.evaluate:
-        t1 = time.time()
-        if scene.queries:
-            qviews = prepare_views(scene.queries, cfg, desc="query views", progress=progress)
-            training["query"] = evaluate_views(trainer, qviews)
-        training["train"] = evaluate_views(trainer, views[:: max(1, len(views) // 10)])
-        training["time_s"]["evaluate"] = round(time.time() - t1, 2)
-    gm = trainer.gaussian_map()
-    gm.meta.update({"scene": scene.name, "units": scene.units, "training": training,
-                    "feature_resolution": cfg.feature_max_side})
-    if out is not None:
-        gm.save(out)
-        if ckpt is not None and ckpt.exists():
-            ckpt.unlink()
-    return gm
