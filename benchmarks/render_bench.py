@@ -1,9 +1,15 @@
 """Benchmark of gsplatloc.render.rasterize: prints one JSON object.
 
     .venv/bin/python benchmarks/render_bench.py [--device cpu|cuda] [--reps 7]
-                                                [--backend torch|gsplat]
+                                                [--backends torch,cpp]
 
-Scenes (D = 64 features): 30k Gaussians at 320x240 and 100k at 640x480, spread through
+Every scene is run with each backend of ``--backends`` (default on CPU: torch and the
+compiled cpp backend; on CUDA: torch and gsplat), each in a fresh worker process, and
+reported side by side with the ratio ``cpp / torch`` (or ``gsplat / torch``) of every
+time and of the peak memory.
+
+Scenes (D = 64 features): 30k Gaussians at 320x240, 100k at 640x480 and the training
+setting of the CPU defaults, 80k at 320x240 (its ``train_*`` figures), spread through
 a 3D volume in front of the camera with trained-3DGS-like sizes (log-normal screen
 sigma around 1.5 px, anisotropic, a tail of large ones) and opacities. For each scene:
 
@@ -34,7 +40,8 @@ import time
 
 import torch
 
-SCENES = {"30k_320x240": (30_000, 320, 240), "100k_640x480": (100_000, 640, 480)}
+SCENES = {"30k_320x240": (30_000, 320, 240), "100k_640x480": (100_000, 640, 480),
+          "80k_320x240": (80_000, 320, 240)}
 FEATURE_DIM = 64
 
 
@@ -117,6 +124,10 @@ def run_scene(name: str, device: str, reps: int, backend: str = "torch") -> dict
     params = {k: scene[k].clone().requires_grad_(True) for k in grad_keys}
     g = torch.Generator().manual_seed(1)
     pix = torch.randperm(width * height, generator=g)[: width * height // 16].to(device)
+    if backend == "cpp":  # load the extension before the memory baseline
+        from gsplatloc.render.cpp_backend import cpp_status
+
+        assert cpp_status()[0], cpp_status()[1]
     base_rss = _rss_mb() if device == "cpu" else 0.0
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
@@ -157,7 +168,7 @@ def run_scene(name: str, device: str, reps: int, backend: str = "torch") -> dict
         "train_forward_grad": lambda: fwd_grad(pix),
         "train_forward_backward": lambda: fwd_bwd(pix),
     }
-    result: dict = {}
+    result: dict = {"backend": backend, "threads": torch.get_num_threads()}
     for key, fn in timed.items():
         times = _time(fn, reps, device)
         result[key + "_s"] = statistics.median(times)
@@ -195,39 +206,67 @@ def run_scene(name: str, device: str, reps: int, backend: str = "torch") -> dict
     return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}
 
 
+def _ratios(runs: dict, base: str) -> dict:
+    """Per backend other than ``base``: that backend's figure / base's, per key."""
+    out = {}
+    for name, res in runs.items():
+        if name == base:
+            continue
+        out[f"{name}/{base}"] = {
+            k: round(v / runs[base][k], 3) for k, v in res.items()
+            if isinstance(v, float) and k.endswith(("_s", "_mb")) and runs[base].get(k)}
+    return out
+
+
+def _worker(name: str, args, backend: str, env: dict) -> dict:
+    proc = subprocess.run(
+        [sys.executable, __file__, "--scene", name, "--device", args.device,
+         "--reps", str(args.reps), "--backends", backend], check=True,
+        stdout=subprocess.PIPE, text=True, env=env)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--reps", type=int, default=7)
-    ap.add_argument("--backend", choices=("torch", "gsplat"), default="torch",
-                    help="render backend (gsplat: CUDA only, the optional gsplat package)")
+    ap.add_argument("--backends", default=None,
+                    help="comma-separated render backends, the first is the reference of "
+                         "the ratios (default: torch,cpp on CPU, torch,gsplat on CUDA)")
     ap.add_argument("--omp-wait-policy", choices=("default", "passive"), default="default",
                     help="OMP_WAIT_POLICY for the workers; 'passive' avoids the heavy "
                          "slowdown of spinning OpenMP threads on a shared, loaded machine")
     ap.add_argument("--scene", choices=sorted(SCENES), help=argparse.SUPPRESS)
+    ap.add_argument("--scenes", default=",".join(SCENES),
+                    help="comma-separated scenes (default: all)")
     args = ap.parse_args()
-    if args.scene:  # worker: one scene in a fresh process (clean peak-memory figure)
-        print(json.dumps(run_scene(args.scene, args.device, args.reps, args.backend)))
+    if args.scene:  # worker: one scene, one backend in a fresh process (clean peak memory)
+        print(json.dumps(run_scene(args.scene, args.device, args.reps, args.backends)))
         return
+    backends = (args.backends or ("torch,cpp" if args.device == "cpu" else "torch,gsplat"))
+    backends = backends.split(",")
     out = {
         "device": args.device if args.device != "cuda" else torch.cuda.get_device_name(),
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "reps": args.reps,
-        "backend": args.backend,
+        "backends": backends,
         "load_avg_1min": round(os.getloadavg()[0], 2),
         "omp_wait_policy": args.omp_wait_policy,
     }
+    if "cpp" in backends:  # build (or load) once here, so that no worker times a build
+        from gsplatloc.render.cpp_backend import cpp_status
+
+        ok, why = cpp_status()
+        out["cpp_status"] = why
+        if not ok:
+            backends.remove("cpp")
     env = dict(os.environ)
     if args.omp_wait_policy == "passive":
         env["OMP_WAIT_POLICY"] = "PASSIVE"
-    for name in SCENES:
-        proc = subprocess.run(
-            [sys.executable, __file__, "--scene", name, "--device", args.device,
-             "--reps", str(args.reps), "--backend", args.backend], check=True,
-            stdout=subprocess.PIPE, text=True,
-            env=env)
-        out[name] = json.loads(proc.stdout.strip().splitlines()[-1])
+    for name in args.scenes.split(","):
+        runs = {b: _worker(name, args, b, env) for b in backends}
+        out[name] = {**runs, "ratios": _ratios(runs, backends[0])}
     out["load_avg_1min_after"] = round(os.getloadavg()[0], 2)
     print(json.dumps(out, indent=1))
 

@@ -159,82 +159,114 @@ def plan_tiles(
     plan = TilePlan(width, height, block, bx_n, by_n, m, [], chunk_of_block, slot_in_chunk)
     if m == 0:
         return plan
-
     with torch.no_grad():
         md = means2d.detach()
-        r = radii.to(md.dtype)
-        # 3-sigma tile rectangle (16x16 tiles), in block units
-        x0 = torch.floor((md[:, 0] - r) / TILE_SIZE).clamp(0, tiles_x).long() * sub
-        x1 = torch.ceil((md[:, 0] + r) / TILE_SIZE).clamp(0, tiles_x).long() * sub
-        y0 = torch.floor((md[:, 1] - r) / TILE_SIZE).clamp(0, tiles_y).long() * sub
-        y1 = torch.ceil((md[:, 1] + r) / TILE_SIZE).clamp(0, tiles_y).long() * sub
-        if conics is not None and opacities is not None:
-            # bounding box of {q <= 2 ln(255 o)}: half extents sqrt(Q Sigma_xx), ...
-            cn = conics.detach()
-            det = (cn[:, 0] * cn[:, 2] - cn[:, 1] * cn[:, 1]).clamp_min(1e-30)
-            q = 2.0 * torch.log((opacities.detach() / _ALPHA_MIN).clamp_min(1.0))
-            ex = torch.sqrt(q * cn[:, 2] / det) * 1.001 + 1e-3
-            ey = torch.sqrt(q * cn[:, 0] / det) * 1.001 + 1e-3
-            bx0, bx1 = _blocks_meeting(md[:, 0], ex, block, bx_n)
-            by0, by1 = _blocks_meeting(md[:, 1], ey, block, by_n)
-            x0, x1 = torch.maximum(x0, bx0), torch.minimum(x1, bx1)
-            y0, y1 = torch.maximum(y0, by0), torch.minimum(y1, by1)
-        nx = (x1 - x0).clamp_min(0)
-        ny = (y1 - y0).clamp_min(0)
-        n = nx * ny  # blocks per Gaussian
-
-        # pairs generated front to back, then stably sorted by block: depth order
-        order = torch.argsort(depths.detach(), stable=True)
-        n_o = n[order]
-        total = int(n_o.sum())
-        if total == 0:
+        x0, x1, y0, y1 = _block_ranges(md, radii, conics, opacities, plan, tiles_x, tiles_y)
+        pairs = _sorted_pairs(x0, x1, y0, y1, depths, bx_n, index)
+        if pairs is None:
             return plan
-        gid = torch.repeat_interleave(order, n_o)
-        starts = torch.cumsum(n_o, 0) - n_o
-        k = torch.arange(total, device=device) - torch.repeat_interleave(starts, n_o)
-        nx_g = nx[gid]
-        bx = x0[gid] + k % nx_g
-        by = y0[gid] + torch.div(k, nx_g, rounding_mode="floor")
-        blk = (by * bx_n + bx).to(torch.int32)  # int32 sorts faster
-        blk_sorted, perm = torch.sort(blk, stable=True)
-        gid_sorted = gid[perm] if index is None else index[gid[perm]]
-
+        blk_sorted, gid_sorted = pairs
         counts = torch.bincount(blk_sorted, minlength=bx_n * by_n)
         start = torch.cumsum(counts, 0) - counts
         nonempty = torch.nonzero(counts > 0).squeeze(1)
         cnt_sorted, o2 = torch.sort(counts[nonempty], descending=True, stable=True)
         blocks_sorted = nonempty[o2]
-        cnt_list = cnt_sorted.tolist()
-
-        ppb = block * block
-        groups: list[tuple[int, int, int]] = []  # (begin, end, padded length)
-        i, nb = 0, len(cnt_list)
-        while i < nb:
-            L = -(-cnt_list[i] // pad_multiple) * pad_multiple
-            max_b = max(1, slot_budget // (ppb * L))
-            lo = min(0.75 * L, L - pad_multiple)
-            j = i + 1
-            while j < nb and j - i < max_b and cnt_list[j] >= lo:
-                j += 1
-            groups.append((i, j, L))
-            i = j
-
-        dtype = md.dtype
-        for ci, (i, j, L) in enumerate(groups):
-            bids = blocks_sorted[i:j]
-            ar = torch.arange(L, device=device)
-            idx = start[bids][:, None] + ar
-            valid = ar < counts[bids][:, None]
-            ids = torch.where(valid, gid_sorted[idx.clamp_max(total - 1)], 0)
-            bxs = bids % bx_n
-            bys = torch.div(bids, bx_n, rounding_mode="floor")
-            centers = torch.stack([bxs * block + block / 2, bys * block + block / 2],
-                                  dim=-1).to(dtype)
-            plan.chunks.append(Chunk(block_x=bxs, block_y=bys, ids=ids, pad=~valid,
-                                     centers=centers))
-            chunk_of_block[bids] = ci
-            slot_in_chunk[bids] = torch.arange(j - i, device=device)
+        groups = _group_blocks(cnt_sorted.tolist(), block * block, slot_budget, pad_multiple)
+        for i, j, L in groups:
+            _add_chunk(plan, blocks_sorted[i:j], start, counts, gid_sorted, L, md.dtype)
     return plan
+
+
+def _block_ranges(md: Tensor, radii: Tensor, conics: Tensor | None,
+                  opacities: Tensor | None, plan: TilePlan, tiles_x: int,
+                  tiles_y: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per Gaussian, the block ranges [x0, x1) x [y0, y1): its 3-sigma tile rectangle
+    (16x16 tiles, in block units), cut to the exact culling box when conics and
+    opacities are given."""
+    block, bx_n, by_n = plan.block, plan.blocks_x, plan.blocks_y
+    sub = TILE_SIZE // block
+    r = radii.to(md.dtype)
+    x0 = torch.floor((md[:, 0] - r) / TILE_SIZE).clamp(0, tiles_x).long() * sub
+    x1 = torch.ceil((md[:, 0] + r) / TILE_SIZE).clamp(0, tiles_x).long() * sub
+    y0 = torch.floor((md[:, 1] - r) / TILE_SIZE).clamp(0, tiles_y).long() * sub
+    y1 = torch.ceil((md[:, 1] + r) / TILE_SIZE).clamp(0, tiles_y).long() * sub
+    if conics is not None and opacities is not None:
+        # bounding box of {q <= 2 ln(255 o)}: half extents sqrt(Q Sigma_xx), ...
+        cn = conics.detach()
+        det = (cn[:, 0] * cn[:, 2] - cn[:, 1] * cn[:, 1]).clamp_min(1e-30)
+        q = 2.0 * torch.log((opacities.detach() / _ALPHA_MIN).clamp_min(1.0))
+        ex = torch.sqrt(q * cn[:, 2] / det) * 1.001 + 1e-3
+        ey = torch.sqrt(q * cn[:, 0] / det) * 1.001 + 1e-3
+        bx0, bx1 = _blocks_meeting(md[:, 0], ex, block, bx_n)
+        by0, by1 = _blocks_meeting(md[:, 1], ey, block, by_n)
+        x0, x1 = torch.maximum(x0, bx0), torch.minimum(x1, bx1)
+        y0, y1 = torch.maximum(y0, by0), torch.minimum(y1, by1)
+    return x0, x1, y0, y1
+
+
+def _sorted_pairs(x0: Tensor, x1: Tensor, y0: Tensor, y1: Tensor, depths: Tensor,
+                  bx_n: int, index: Tensor | None) -> tuple[Tensor, Tensor] | None:
+    """(block, Gaussian) pairs sorted by block, front to back within a block: the
+    sorted int32 block ids and the Gaussian ids (``index[i]`` when given); None when
+    there are no pairs."""
+    device = x0.device
+    nx = (x1 - x0).clamp_min(0)
+    ny = (y1 - y0).clamp_min(0)
+    n = nx * ny  # blocks per Gaussian
+    # pairs generated front to back, then stably sorted by block: depth order
+    order = torch.argsort(depths.detach(), stable=True)
+    n_o = n[order]
+    total = int(n_o.sum())
+    if total == 0:
+        return None
+    gid = torch.repeat_interleave(order, n_o)
+    starts = torch.cumsum(n_o, 0) - n_o
+    k = torch.arange(total, device=device) - torch.repeat_interleave(starts, n_o)
+    nx_g = nx[gid]
+    bx = x0[gid] + k % nx_g
+    by = y0[gid] + torch.div(k, nx_g, rounding_mode="floor")
+    blk = (by * bx_n + bx).to(torch.int32)  # int32 sorts faster
+    blk_sorted, perm = torch.sort(blk, stable=True)
+    gid_sorted = gid[perm] if index is None else index[gid[perm]]
+    return blk_sorted, gid_sorted
+
+
+def _group_blocks(cnt_list: list[int], ppb: int, slot_budget: int,
+                  pad_multiple: int) -> list[tuple[int, int, int]]:
+    """Chunks (begin, end, padded length) over blocks sorted by decreasing list length:
+    similar lengths (>= 3/4 of the first), about ``slot_budget`` slots each."""
+    groups: list[tuple[int, int, int]] = []
+    i, nb = 0, len(cnt_list)
+    while i < nb:
+        L = -(-cnt_list[i] // pad_multiple) * pad_multiple
+        max_b = max(1, slot_budget // (ppb * L))
+        lo = min(0.75 * L, L - pad_multiple)
+        j = i + 1
+        while j < nb and j - i < max_b and cnt_list[j] >= lo:
+            j += 1
+        groups.append((i, j, L))
+        i = j
+    return groups
+
+
+def _add_chunk(plan: TilePlan, bids: Tensor, start: Tensor, counts: Tensor,
+               gid_sorted: Tensor, L: int, dtype: torch.dtype) -> None:
+    """Append the chunk of blocks ``bids`` (lists padded to ``L``) to ``plan``."""
+    device = bids.device
+    total = gid_sorted.shape[0]
+    block, bx_n = plan.block, plan.blocks_x
+    ar = torch.arange(L, device=device)
+    idx = start[bids][:, None] + ar
+    valid = ar < counts[bids][:, None]
+    ids = torch.where(valid, gid_sorted[idx.clamp_max(total - 1)], 0)
+    bxs = bids % bx_n
+    bys = torch.div(bids, bx_n, rounding_mode="floor")
+    centers = torch.stack([bxs * block + block / 2, bys * block + block / 2],
+                          dim=-1).to(dtype)
+    ci = len(plan.chunks)
+    plan.chunks.append(Chunk(block_x=bxs, block_y=bys, ids=ids, pad=~valid, centers=centers))
+    plan.chunk_of_block[bids] = ci
+    plan.slot_in_chunk[bids] = torch.arange(bids.shape[0], device=device)
 
 
 def plan_subset(plan: TilePlan, pixels: Tensor) -> list[SubsetChunk | None]:

@@ -26,7 +26,7 @@
 namespace {
 
 constexpr int TILE = 16;
-constexpr int SB = 8;                  // culling sub-block (divides TILE)
+constexpr int SB = 4;                  // culling sub-block (divides TILE)
 constexpr int NSB = (TILE / SB) * (TILE / SB);
 constexpr double ALPHA_MAX = 0.99;
 constexpr double ALPHA_MIN = 1.0 / 255.0;
@@ -135,38 +135,183 @@ struct TileLists {
     base.resize(n);
     feat.resize(n);
     for (auto& s : sub) s.clear();
+    constexpr int ns = TILE / SB;
     for (int l = 0; l < n; ++l) {
       const Packed<S>& e = p[rk[l]];
       const int64_t gi = order[rk[l]];
       g[l] = e;
       base[l] = base_vals + NB * gi;
       feat[l] = D > 0 ? feat_vals + int64_t(D) * gi : nullptr;
-      for (int sy = 0; sy < TILE / SB; ++sy) {
-        const double y0 = ty * TILE + sy * SB + 0.5, y1 = y0 + SB - 1;
-        if (e.my + e.ey < y0 || e.my - e.ey > y1) continue;
-        for (int sx = 0; sx < TILE / SB; ++sx) {
-          const double x0 = tx * TILE + sx * SB + 0.5, x1 = x0 + SB - 1;
-          if (e.mx + e.ex < x0 || e.mx - e.ex > x1) continue;
-          sub[sy * (TILE / SB) + sx].push_back(l);
-        }
-      }
+      int sx0, sx1, sy0, sy1;  // sub-blocks meeting the culling box (tile-relative)
+      cells_meeting(double(e.mx) - tx * TILE, e.ex, SB, ns, sx0, sx1);
+      cells_meeting(double(e.my) - ty * TILE, e.ey, SB, ns, sy0, sy1);
+      for (int sy = sy0; sy < sy1; ++sy)
+        for (int sx = sx0; sx < sx1; ++sx) sub[sy * ns + sx].push_back(l);
     }
   }
 };
 
-// alpha of Gaussian e at pixel centre (px, py), or 0 when skipped (< 1/255); sets
-// `clamped` when the 0.99 clamp is active. Also returns dx, dy.
+// e^x for x <= 0 in float, branch-free so that loops over pixels vectorise (Cephes-style
+// range reduction and polynomial, about 1 ulp); double uses std::exp.
+inline float exp_neg(float x) {
+  x = std::max(x, -30.0f);  // no denormals (e^-30 is cut anyway)
+  const float n = std::floor(x * 1.44269504088896341f + 0.5f);
+  float r = x - n * 0.693359375f;
+  r = r - n * -2.12194440e-4f;
+  float y = 1.9875691500e-4f;
+  y = y * r + 1.3981999507e-3f;
+  y = y * r + 8.3334519073e-3f;
+  y = y * r + 4.1665795894e-2f;
+  y = y * r + 1.6666665459e-1f;
+  y = y * r + 5.0000001201e-1f;
+  y = y * r * r + r + 1.0f;
+  int32_t bits = (int32_t(n) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(float));
+  return y * scale;
+}
+inline double exp_neg(double x) { return std::exp(x); }
+
+constexpr int SBP = SB * SB;  // pixels per sub-block
+
+// Contributors of the pixels of one sub-block, front to back: Gaussian (local index),
+// alpha (0.99 where clamped) and weight w = alpha T.
 template <typename S>
-inline S pixel_alpha(const Packed<S>& e, S px, S py, S& dx, S& dy, bool& clamped) {
-  dx = px - e.mx;
-  dy = py - e.my;
-  const S q = e.a * dx * dx + S(2) * e.b * dx * dy + e.c * dy * dy;
-  if (!(q <= e.qmax)) return S(0);
-  S alpha = e.o * std::exp(S(-0.5) * q);
-  clamped = alpha >= S(ALPHA_MAX);
-  if (clamped) alpha = S(ALPHA_MAX);
-  if (alpha < S(ALPHA_MIN)) return S(0);
-  return alpha;
+struct Contribs {
+  std::vector<int> idx;  // [SBP, cap]
+  std::vector<S> alpha, w;
+  int cap = 0;
+  int count[SBP];
+
+  void reserve(int n) {
+    if (n > cap) {
+      cap = n;
+      idx.resize(size_t(SBP) * cap);
+      alpha.resize(size_t(SBP) * cap);
+      w.resize(size_t(SBP) * cap);
+    }
+  }
+};
+
+// Evaluates the sub-block's Gaussians at its pixel centres, vectorised over the pixels.
+template <typename S>
+void contributors(const TileLists<S>& tl, const std::vector<int>& lst, int x0, int y0,
+                  const Grid& gr, Contribs<S>& cb) {
+  S px[SBP], py[SBP], T[SBP], al[SBP], wt[SBP];
+  int live_n = 0;
+  bool live[SBP];
+  for (int p = 0; p < SBP; ++p) {
+    const int x = x0 + p % SB, y = y0 + p / SB;
+    px[p] = S(x + 0.5);
+    py[p] = S(y + 0.5);
+    T[p] = S(1);
+    live[p] = x < gr.width && y < gr.height;
+    live_n += live[p];
+    cb.count[p] = 0;
+  }
+  cb.reserve(int(lst.size()));
+  const int cap = cb.cap;
+  for (int l : lst) {
+    if (live_n == 0) break;
+    const Packed<S>& e = tl.g[l];
+    int hits = 0, stops = 0;
+#pragma omp simd reduction(+ : hits, stops)
+    for (int p = 0; p < SBP; ++p) {
+      const S dx = px[p] - e.mx, dy = py[p] - e.my;
+      const S q = e.a * dx * dx + S(2) * e.b * dx * dy + e.c * dy * dy;
+      S a = q <= e.qmax ? e.o * exp_neg(S(-0.5) * q) : S(0);
+      a = std::min(a, S(ALPHA_MAX));
+      const bool use = live[p] && a >= S(ALPHA_MIN);
+      const S nT = T[p] * (S(1) - a);
+      const bool stop = use && nT <= S(T_MIN);
+      const bool take = use && !stop;
+      al[p] = a;
+      wt[p] = take ? a * T[p] : S(0);
+      T[p] = take ? nT : T[p];
+      live[p] = live[p] && !stop;
+      hits += take;
+      stops += stop;
+    }
+    live_n -= stops;
+    if (hits == 0) continue;
+    for (int p = 0; p < SBP; ++p) {
+      if (wt[p] == S(0)) continue;
+      const int k = p * cap + cb.count[p]++;
+      cb.idx[k] = l;
+      cb.alpha[k] = al[p];
+      cb.w[k] = wt[p];
+    }
+  }
+}
+
+// float: the same evaluation with explicit 16-lane vectors (GCC/Clang vector extensions;
+// AVX-512 or pairs of AVX2 registers under -march=native), one lane per pixel.
+typedef float vf16 __attribute__((vector_size(64)));
+typedef int32_t vi16 __attribute__((vector_size(64)));
+static_assert(SBP == 16, "the vector path holds one 4x4 sub-block");
+
+inline vf16 exp_neg_v(vf16 x) {  // e^x for x <= 0, as exp_neg
+  // e^-30 = 1e-13 is far below 1/255; a lower floor would produce denormals (slow)
+  x = x > -30.0f ? x : vf16{} - 30.0f;
+  const vf16 nf = x * 1.44269504088896341f - 0.5f;
+  const vi16 ni = __builtin_convertvector(nf, vi16);  // trunc: round to nearest for x <= 0
+  const vf16 n = __builtin_convertvector(ni, vf16);
+  vf16 r = x - n * 0.693359375f;
+  r = r - n * -2.12194440e-4f;
+  vf16 y = r * 1.9875691500e-4f + 1.3981999507e-3f;
+  y = y * r + 8.3334519073e-3f;
+  y = y * r + 4.1665795894e-2f;
+  y = y * r + 1.6666665459e-1f;
+  y = y * r + 5.0000001201e-1f;
+  y = y * r * r + r + 1.0f;
+  const vi16 bits = (ni + 127) << 23;
+  return y * reinterpret_cast<const vf16&>(bits);
+}
+
+template <>
+void contributors<float>(const TileLists<float>& tl, const std::vector<int>& lst, int x0,
+                         int y0, const Grid& gr, Contribs<float>& cb) {
+  vf16 px, py, T;
+  vi16 live;
+  for (int p = 0; p < SBP; ++p) {
+    const int x = x0 + p % SB, y = y0 + p / SB;
+    px[p] = float(x + 0.5);
+    py[p] = float(y + 0.5);
+    T[p] = 1.0f;
+    live[p] = (x < gr.width && y < gr.height) ? -1 : 0;
+    cb.count[p] = 0;
+  }
+  cb.reserve(int(lst.size()));
+  const int cap = cb.cap;
+  for (int l : lst) {
+    const Packed<float>& e = tl.g[l];
+    const vf16 dx = px - e.mx, dy = py - e.my;
+    const vf16 q = e.a * dx * dx + (2.0f * e.b) * dx * dy + e.c * dy * dy;
+    vf16 a = e.o * exp_neg_v(-0.5f * q);
+    a = q <= e.qmax ? a : vf16{};
+    a = a < float(ALPHA_MAX) ? a : vf16{} + float(ALPHA_MAX);
+    const vf16 nT = T * (1.0f - a);
+    const vi16 use = live & (a >= float(ALPHA_MIN));
+    const vi16 stop = use & (nT <= float(T_MIN));
+    const vi16 take = use & ~stop;
+    const vf16 wt = take ? a * T : vf16{};
+    T = take ? nT : T;
+    live &= ~stop;
+    unsigned bits = 0, alive = 0;
+    for (int p = 0; p < SBP; ++p) {
+      bits |= unsigned(take[p] & 1) << p;
+      alive |= unsigned(live[p] & 1) << p;
+    }
+    while (bits) {
+      const int p = __builtin_ctz(bits);
+      bits &= bits - 1;
+      const int k = p * cap + cb.count[p]++;
+      cb.idx[k] = l;
+      cb.alpha[k] = a[p];
+      cb.w[k] = wt[p];
+    }
+    if (!alive) break;
+  }
 }
 
 template <typename S>
@@ -182,10 +327,10 @@ struct FwdArgs {
   int D;
 };
 
-// Composite one pixel over `lst`; writes its outputs.
+// Sums the contributions of pixel p of the sub-block; writes its outputs.
 template <typename S, int DC>
-inline void forward_pixel(const TileLists<S>& tl, const std::vector<int>& lst, S px, S py,
-                          int64_t pix, const FwdArgs<S>& a) {
+inline void forward_pixel(const TileLists<S>& tl, const Contribs<S>& cb, int p, int64_t pix,
+                          const FwdArgs<S>& a) {
   const int D = DC > 0 ? DC : a.D;
   S acc[NB] = {0, 0, 0, 0, 0};
   const int64_t row = a.pixel_slot ? a.pixel_slot[pix] : pix;
@@ -195,15 +340,12 @@ inline void forward_pixel(const TileLists<S>& tl, const std::vector<int>& lst, S
     for (int d = 0; d < DC; ++d) facc[d] = 0;
   else if (fo)
     std::fill(fo, fo + D, S(0));
-  S T = 1;
-  for (int l : lst) {
-    S dx, dy;
-    bool clamped = false;
-    const S al = pixel_alpha(tl.g[l], px, py, dx, dy, clamped);
-    if (al == S(0)) continue;
-    const S nT = T * (S(1) - al);
-    if (nT <= S(T_MIN)) break;
-    const S w = al * T;
+  const int n = cb.count[p];
+  const int* ids = cb.idx.data() + size_t(p) * cb.cap;
+  const S* ws = cb.w.data() + size_t(p) * cb.cap;
+  for (int k = 0; k < n; ++k) {
+    const int l = ids[k];
+    const S w = ws[k];
     const S* v = tl.base[l];
     for (int c = 0; c < NB; ++c) acc[c] += w * v[c];
     if (fo) {
@@ -216,7 +358,6 @@ inline void forward_pixel(const TileLists<S>& tl, const std::vector<int>& lst, S
         for (int d = 0; d < D; ++d) fo[d] += w * f[d];
       }
     }
-    T = nT;
   }
   a.rgb[3 * pix] = acc[0];
   a.rgb[3 * pix + 1] = acc[1];
@@ -227,25 +368,37 @@ inline void forward_pixel(const TileLists<S>& tl, const std::vector<int>& lst, S
     for (int d = 0; d < DC; ++d) fo[d] = facc[d];
 }
 
+// Calls fn(sub-block list, x0, y0) for the sub-blocks of tile t.
+template <typename F>
+inline void for_sub_blocks(int t, const Grid& gr, F&& fn) {
+  const int tx = t % gr.tiles_x, ty = t / gr.tiles_x;
+  for (int s = 0; s < NSB; ++s) {
+    const int x0 = tx * TILE + (s % (TILE / SB)) * SB;
+    const int y0 = ty * TILE + (s / (TILE / SB)) * SB;
+    if (x0 < gr.width && y0 < gr.height) fn(s, x0, y0);
+  }
+}
+
 template <typename S, int DC>
 void forward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>& offsets,
                    const std::vector<int32_t>& ranks, const Grid& gr, const FwdArgs<S>& a) {
 #pragma omp parallel
   {
     TileLists<S> tl;
+    Contribs<S> cb;
 #pragma omp for schedule(dynamic, 1)
     for (int t = 0; t < gr.tiles(); ++t) {
-      const int tx = t % gr.tiles_x, ty = t / gr.tiles_x;
       const int n = offsets[t + 1] - offsets[t];
-      tl.build(p, ranks.data() + offsets[t], n, a.order, a.base_vals, a.feat_vals, a.D, tx, ty);
-      for (int s = 0; s < NSB; ++s) {
-        const int x0 = tx * TILE + (s % (TILE / SB)) * SB;
-        const int y0 = ty * TILE + (s / (TILE / SB)) * SB;
-        for (int y = y0; y < std::min(y0 + SB, gr.height); ++y)
-          for (int x = x0; x < std::min(x0 + SB, gr.width); ++x)
-            forward_pixel<S, DC>(tl, tl.sub[s], S(x + 0.5), S(y + 0.5),
-                                 int64_t(y) * gr.width + x, a);
-      }
+      tl.build(p, ranks.data() + offsets[t], n, a.order, a.base_vals, a.feat_vals, a.D,
+               t % gr.tiles_x, t / gr.tiles_x);
+      for_sub_blocks(t, gr, [&](int s, int x0, int y0) {
+        contributors(tl, tl.sub[s], x0, y0, gr, cb);
+        for (int q = 0; q < SBP; ++q) {
+          const int x = x0 + q % SB, y = y0 + q / SB;
+          if (x < gr.width && y < gr.height)
+            forward_pixel<S, DC>(tl, cb, q, int64_t(y) * gr.width + x, a);
+        }
+      });
     }
   }
 }
@@ -262,46 +415,25 @@ struct BwdArgs {
   int stride;       // NG + NB + D: one accumulator row
 };
 
-// Per-thread scratch of the backward pass.
-template <typename S>
-struct BwdScratch {
-  std::vector<S> local;  // [n, stride] tile-local accumulators
-  std::vector<int> cl;   // contributors of one pixel: local index
-  std::vector<S> ca, cw;
-  std::vector<char> cc;
-};
-
+// Reverse traversal of pixel p's contributors, accumulating into `local` ([n, stride]).
 template <typename S, int DC>
-inline void backward_pixel(const TileLists<S>& tl, const std::vector<int>& lst, S px, S py,
-                           int64_t pix, const BwdArgs<S>& a, BwdScratch<S>& sc) {
+inline void backward_pixel(const TileLists<S>& tl, const Contribs<S>& cb, int p, S px, S py,
+                           int64_t pix, const BwdArgs<S>& a, S* local) {
   const int D = DC > 0 ? DC : a.D;
-  // forward again, keeping the contributors (exact T, no division by 1 - alpha)
-  int n = 0;
-  S T = 1;
-  for (int l : lst) {
-    S dx, dy;
-    bool clamped = false;
-    const S al = pixel_alpha(tl.g[l], px, py, dx, dy, clamped);
-    if (al == S(0)) continue;
-    const S nT = T * (S(1) - al);
-    if (nT <= S(T_MIN)) break;
-    sc.cl[n] = l;
-    sc.ca[n] = al;
-    sc.cw[n] = al * T;
-    sc.cc[n] = clamped;
-    ++n;
-    T = nT;
-  }
+  const int n = cb.count[p];
   if (n == 0) return;
+  const int* ids = cb.idx.data() + size_t(p) * cb.cap;
+  const S* ws = cb.w.data() + size_t(p) * cb.cap;
+  const S* as = cb.alpha.data() + size_t(p) * cb.cap;
   const S* gb = a.g_base + NB * pix;
   const int64_t row = a.pixel_slot ? a.pixel_slot[pix] : pix;
   const S* gf = (D > 0 && a.g_feat && row >= 0) ? a.g_feat + row * D : nullptr;
   S suffix = 0;  // sum over later contributors of w_j <dL/dout, v_j>
   for (int k = n - 1; k >= 0; --k) {
-    const int l = sc.cl[k];
-    const S w = sc.cw[k], al = sc.ca[k];
+    const int l = ids[k];
+    const S w = ws[k], al = as[k];
     const S* v = tl.base[l];
-    S* acc = sc.local.data() + int64_t(l) * a.stride;
+    S* acc = local + int64_t(l) * a.stride;
     S g = 0;
     for (int c = 0; c < NB; ++c) {
       g += gb[c] * v[c];
@@ -319,7 +451,8 @@ inline void backward_pixel(const TileLists<S>& tl, const std::vector<int>& lst, 
       g += gs;
     }
     const S wg = w * g;
-    const S dla = sc.cc[k] ? S(0) : wg - al / (S(1) - al) * suffix;
+    // d L / d log(alpha); zero where the 0.99 clamp is active (as composite.py)
+    const S dla = al == S(ALPHA_MAX) ? S(0) : wg - al / (S(1) - al) * suffix;
     suffix += wg;
     const Packed<S>& e = tl.g[l];
     const S dx = px - e.mx, dy = py - e.my;
@@ -343,29 +476,27 @@ void backward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>&
     std::vector<S>& buf = bufs[tid];
     buf.assign(m * a.stride, S(0));
     TileLists<S> tl;
-    BwdScratch<S> sc;
+    Contribs<S> cb;
+    std::vector<S> local;
 #pragma omp for schedule(static, 1)  // deterministic for a given thread count
     for (int t = 0; t < gr.tiles(); ++t) {
-      const int tx = t % gr.tiles_x, ty = t / gr.tiles_x;
       const int n = offsets[t + 1] - offsets[t];
       if (n == 0) continue;
       const int32_t* rk = ranks.data() + offsets[t];
-      tl.build(p, rk, n, a.order, a.base_vals, a.feat_vals, a.D, tx, ty);
-      sc.local.assign(int64_t(n) * a.stride, S(0));
-      sc.cl.resize(n);
-      sc.ca.resize(n);
-      sc.cw.resize(n);
-      sc.cc.resize(n);
-      for (int s = 0; s < NSB; ++s) {
-        const int x0 = tx * TILE + (s % (TILE / SB)) * SB;
-        const int y0 = ty * TILE + (s / (TILE / SB)) * SB;
-        for (int y = y0; y < std::min(y0 + SB, gr.height); ++y)
-          for (int x = x0; x < std::min(x0 + SB, gr.width); ++x)
-            backward_pixel<S, DC>(tl, tl.sub[s], S(x + 0.5), S(y + 0.5),
-                                  int64_t(y) * gr.width + x, a, sc);
-      }
+      tl.build(p, rk, n, a.order, a.base_vals, a.feat_vals, a.D, t % gr.tiles_x,
+               t / gr.tiles_x);
+      local.assign(int64_t(n) * a.stride, S(0));
+      for_sub_blocks(t, gr, [&](int s, int x0, int y0) {
+        contributors(tl, tl.sub[s], x0, y0, gr, cb);
+        for (int q = 0; q < SBP; ++q) {
+          const int x = x0 + q % SB, y = y0 + q / SB;
+          if (x < gr.width && y < gr.height)
+            backward_pixel<S, DC>(tl, cb, q, S(x + 0.5), S(y + 0.5),
+                                  int64_t(y) * gr.width + x, a, local.data());
+        }
+      });
       for (int l = 0; l < n; ++l) {
-        const S* src = sc.local.data() + int64_t(l) * a.stride;
+        const S* src = local.data() + int64_t(l) * a.stride;
         S* dst = buf.data() + int64_t(rk[l]) * a.stride;
 #pragma omp simd
         for (int j = 0; j < a.stride; ++j) dst[j] += src[j];
