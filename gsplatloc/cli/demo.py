@@ -7,6 +7,7 @@ table and writes into OUT: scene/ (when generated), map/, REPORT.json and figure
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 from typing import Optional
@@ -31,39 +32,16 @@ def run_demo(out: Path, scene_path: Optional[Path] = None, iterations: Optional[
              max_side: Optional[int] = None, device: str = "auto", seed: int = 0, progress: bool = True,
              scene_options: Optional[dict] = None, adam_curve: bool = True) -> dict:
     """Run the demo; returns the report dict (also written to OUT/REPORT.json)."""
-    from ..evaluation import figures
     from ..evaluation.evaluate import evaluate, format_table, write_json
     from ..localize import Localizer, VARIANTS
-    from ..localize.warp import refine
-    from ..mapping import build_map, cpu_or_gpu_defaults
-    from ..data import load_scene
-    from ..synthetic import make_scene
+    from ..mapping import build_map
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    t0 = t_start
-    # ---------------------------------------------------------------- scene
-    if scene_path is None:
-        scene_dir = out / "scene"
-        if not (scene_dir / "sparse").exists():
-            make_scene(scene_dir, seed=seed, overwrite=True, **(scene_options or {}))
-        scene = load_scene(scene_dir)
-        t0 = _stage(f"scene: generated {scene.summary()}", t0)
-    else:
-        scene = load_scene(scene_path)
-        t0 = _stage(f"scene: {scene.summary()}", t0)
-    if not scene.queries:
-        raise GsplatlocError(f"{scene.root}: the scene has no query frames (test.txt)")
-    # ---------------------------------------------------------------- map
-    cfg = cpu_or_gpu_defaults(device)
-    if cfg.device == "cpu":
-        cfg = dataclasses.replace(cfg, **DEMO_CPU)
-    if iterations:
-        cfg = dataclasses.replace(cfg, iterations=iterations)
-    if max_side:
-        cfg = dataclasses.replace(cfg, feature_max_side=max_side, max_side=min(cfg.max_side, max_side))
-    cfg = dataclasses.replace(cfg, seed=seed)
+    scene = _demo_scene(out, scene_path, seed, scene_options)
+    t0 = _stage(f"scene: {'generated ' if scene_path is None else ''}{scene.summary()}", t_start)
+    cfg = _demo_config(device, iterations, max_side, seed)
     print(f"         mapping settings: {cfg.iterations} iterations, renders {cfg.max_side}px, XFeat targets "
           f"{cfg.feature_max_side}px, at most {cfg.max_gaussians} Gaussians, device {cfg.device}"
           + (" (the demo's CPU settings, for 5 minutes on 2 cores; README lists better settings and their "
@@ -73,41 +51,13 @@ def run_demo(out: Path, scene_path: Optional[Path] = None, iterations: Optional[
     q = gm.meta["training"].get("query", {})
     t0 = _stage(f"map: {len(gm)} Gaussians, query-view PSNR {q.get('psnr', float('nan')):.2f} dB, feature cosine "
                 f"{q.get('feature_cosine', float('nan')):.3f} -> {map_dir}", t0)
-    # ---------------------------------------------------------------- localize
     loc = Localizer(gm, device=cfg.device)
     report, results = evaluate(loc, scene, VARIANTS, map_path=str(map_dir), progress=progress, record=True,
                                return_results=True)
     report["settings"] = {"mapping": gm.meta["training"], "localizer": to_jsonable(loc.config)}
     t0 = _stage("localized every query with coarse, base and fine", t0)
     print(format_table(report))
-    # ---------------------------------------------------------------- figures
-    figs = {}
-    figs["error_cdf"] = figures.error_cdf(report, out / "error_cdf.png")
-    frames = scene.queries
-    base = results["base"]
-    starts = [r.diagnostics.get("coarse_pose") if r.localized else None for r in base]
-    curves = {"base (Gauss-Newton)": figures.curves_from_histories(
-        frames, starts, [r.diagnostics.get("warp_history", []) for r in base])}
-    if adam_curve:  # the paper's solver from the same coarse poses, for comparison
-        adam_hist = []
-        wcfg = dataclasses.replace(loc.config.warp, solver="adam", record=True)
-        for f, r in zip(frames, base):
-            if not r.localized:
-                adam_hist.append([])
-                continue
-            ref = r.diagnostics["warp_reference"]
-            img, K = _query_at(loc, f)
-            T = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=loc.device)  # noqa: E731
-            R0, tt0 = r.diagnostics["coarse_pose"]
-            res = refine(T(img) / 255, ref.rgb.clamp(0, 1), ref.depth, ref.alpha, T(K), T(R0), T(tt0), wcfg)
-            adam_hist.append([(a.double().cpu().numpy(), b.double().cpu().numpy()) for a, b in res.history])
-        curves["adam (paper, lr 1e-3)"] = figures.curves_from_histories(frames, starts, adam_hist)
-    figs["accuracy_vs_iteration"] = figures.accuracy_vs_iteration(curves, out / "accuracy_vs_iteration.png",
-                                                                  scene.name)
-    figs["warp_refinement"] = _warp_figure(loc, frames, base, out / "warp_refinement.png")
-    figs["top_down"] = figures.top_down(gm.means.cpu().numpy(), gm.rgb.cpu().numpy(), frames, results,
-                                        out / "top_down.png", title=f"{scene.name}: map and query cameras",
-                                        mapping_frames=scene.mapping)
+    figs = _demo_figures(loc, scene, gm, report, results, out, adam_curve)
     report["figures"] = {k: str(v.name) for k, v in figs.items()}
     write_json(report, out / "REPORT.json")
     t0 = _stage(f"figures: {', '.join(p.name for p in figs.values())}", t0)
@@ -117,6 +67,82 @@ def run_demo(out: Path, scene_path: Optional[Path] = None, iterations: Optional[
         f"({b[v]['num_localized']}/{b[v]['num_queries']})" for v in VARIANTS)
           + f"; total {time.time() - t_start:.0f} s -> {out}")
     return report
+
+
+def _demo_scene(out: Path, scene_path: Optional[Path], seed: int, scene_options: Optional[dict]):
+    """The scene to run on: ``scene_path``, or the generated room in OUT/scene (made
+    again when missing or generated with another seed); it must have queries."""
+    from ..data import load_scene
+    from ..synthetic import make_scene
+
+    if scene_path is None:
+        scene_dir = out / "scene"
+        try:
+            same = json.loads((scene_dir / "scene.json").read_text()).get("seed") == seed
+        except (OSError, ValueError):
+            same = False
+        if not (same and (scene_dir / "sparse").exists()) or scene_options:
+            make_scene(scene_dir, seed=seed, overwrite=True, **(scene_options or {}))
+        scene_path = scene_dir
+    scene = load_scene(scene_path)
+    if not scene.queries:
+        raise GsplatlocError(f"{scene.root}: the scene has no query frames (test.txt)")
+    return scene
+
+
+def _demo_config(device: str, iterations: Optional[int], max_side: Optional[int], seed: int):
+    """The mapping settings: the device's defaults, the demo's CPU budget, overrides."""
+    from ..mapping import cpu_or_gpu_defaults
+
+    cfg = cpu_or_gpu_defaults(device)
+    if cfg.device == "cpu":
+        cfg = dataclasses.replace(cfg, **DEMO_CPU)
+    if iterations:
+        cfg = dataclasses.replace(cfg, iterations=iterations)
+    if max_side:
+        cfg = dataclasses.replace(cfg, feature_max_side=max_side, max_side=min(cfg.max_side, max_side))
+    return dataclasses.replace(cfg, seed=seed)
+
+
+def _demo_figures(loc, scene, gm, report: dict, results: dict, out: Path, adam_curve: bool) -> dict:
+    """The four figures: error CDF, accuracy vs warp iteration (GN, and the paper's Adam
+    from the same coarse poses), the warp at work on one query, a top-down view."""
+    from ..evaluation import figures
+
+    figs = {"error_cdf": figures.error_cdf(report, out / "error_cdf.png")}
+    frames, base = scene.queries, results["base"]
+    starts = [r.diagnostics.get("coarse_pose") if r.localized else None for r in base]
+    curves = {"base (Gauss-Newton)": figures.curves_from_histories(
+        frames, starts, [r.diagnostics.get("warp_history", []) for r in base])}
+    if adam_curve:
+        curves["adam (paper, lr 1e-3)"] = figures.curves_from_histories(frames, starts,
+                                                                        _adam_histories(loc, frames, base))
+    figs["accuracy_vs_iteration"] = figures.accuracy_vs_iteration(curves, out / "accuracy_vs_iteration.png",
+                                                                  scene.name)
+    figs["warp_refinement"] = _warp_figure(loc, frames, base, out / "warp_refinement.png")
+    figs["top_down"] = figures.top_down(gm.means.cpu().numpy(), gm.rgb.cpu().numpy(), frames, results,
+                                        out / "top_down.png", title=f"{scene.name}: map and query cameras",
+                                        mapping_frames=scene.mapping)
+    return figs
+
+
+def _adam_histories(loc, frames, base) -> list:
+    """Per query, the poses of the paper's Adam warp from Base's coarse pose and reference."""
+    from ..localize.warp import refine
+
+    wcfg = dataclasses.replace(loc.config.warp, solver="adam", record=True)
+    T = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=loc.device)  # noqa: E731
+    hist = []
+    for f, r in zip(frames, base):
+        if not r.localized:
+            hist.append([])
+            continue
+        ref = r.diagnostics["warp_reference"]
+        img, K = _query_at(loc, f)
+        R0, tt0 = r.diagnostics["coarse_pose"]
+        res = refine(T(img) / 255, ref.rgb.clamp(0, 1), ref.depth, ref.alpha, T(K), T(R0), T(tt0), wcfg)
+        hist.append([(a.double().cpu().numpy(), b.double().cpu().numpy()) for a, b in res.history])
+    return hist
 
 
 def _query_at(loc, frame):
