@@ -175,3 +175,27 @@ def cmd_demo(args: argparse.Namespace) -> int:
     run_demo(args.out, scene_path=args.scene, iterations=args.iterations, max_side=args.max_side,
              device=args.device, seed=args.seed)
     return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    """``gsplatloc view MAP [--scene S] [--poses P]... [--report R]``: serve until Ctrl-C."""
+    from ..viewer import require_viser
+
+    require_viser()  # before loading anything: one line naming the extra to install
+    from ..data import load_scene
+    from ..util import resolve_device
+    from ..viewer.app import Viewer
+
+    scene = load_scene(args.scene, format=args.format) if args.scene is not None else None
+    viewer = Viewer(args.map, scene=scene, poses=args.poses, report=args.report, host=args.host, port=args.port,
+                    max_splats=args.max_splats, cut=args.cut, device=resolve_device(args.device))
+    print(f"viewer: {viewer.url} ({len(viewer.splats)} of {viewer.splats.num_total} Gaussians); Ctrl-C to stop",
+          flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.close()
+    return 0

@@ -6,6 +6,7 @@
     gsplatloc demo [--out DIR] [--scene SCENE]
     gsplatloc make-scene OUT [--seed N]
     gsplatloc sfm PHOTOS_DIR|VIDEO --out SCENE
+    gsplatloc view MAP [--scene SCENE] [--poses [VARIANT=]POSES.txt] [--report REPORT.json] [--port 8080]
 
 Bad input prints one line ``error: ...`` and exits with status 2.
 """
@@ -97,6 +98,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--query-every", type=_positive_int, default=None, help="hold every K-th image out as a query")
     p.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"), default="auto")
     p.add_argument("--max-side", type=_positive_int, default=None)
+
+    p = sub.add_parser("view", help="interactive 3D viewer of a map, its cameras and estimates (docs/viewer.md)")
+    p.add_argument("map", type=Path)
+    p.add_argument("--scene", type=Path, default=None, help="scene: mapping cameras, query ground truth and images")
+    p.add_argument("--poses", action="append", default=None, metavar="[VARIANT=]POSES.txt",
+                   help="estimates (name qw qx qy qz tx ty tz, world-to-camera); repeat for several variants")
+    p.add_argument("--report", type=Path, default=None, help="report JSON of `gsplatloc evaluate` (per-query numbers)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=_positive_int, default=8080)
+    p.add_argument("--max-splats", type=_positive_int, default=300_000,
+                   help="level of detail: at most N Gaussians, the most visible (default 300000)")
+    p.add_argument("--cut", type=float, default=1.0, help="hide Gaussians above this fraction of the height (0..1)")
+    p.add_argument("--device", default="cpu", help="device for the query panel's renders")
+    _add_scene_options(p)
     return parser
 
 
