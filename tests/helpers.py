@@ -16,3 +16,23 @@ def one_line_error(excinfo, *must_contain: str) -> str:
     for s in must_contain:
         assert s in msg, f"{s!r} not in {msg!r}"
     return msg
+
+
+def rotation_error_deg(R_a, R_b) -> float:
+    """Angle of R_a R_b^T in degrees, exact near zero (the rotation vector of the nearest
+    rotation, not an arccos of the trace, whose rounding floor on float32 poses is ~0.02 deg)."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    M = np.asarray(R_a, dtype=np.float64) @ np.asarray(R_b, dtype=np.float64).T
+    return float(np.degrees(Rotation.from_matrix(M).magnitude()))
+
+
+def pose_errors(R, t, R_gt, t_gt) -> tuple[float, float]:
+    """(camera-centre distance, rotation angle in degrees) of a world-to-camera pose."""
+    import numpy as np
+
+    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    C = -R.T @ t
+    C_gt = -np.asarray(R_gt, dtype=np.float64).T @ np.asarray(t_gt, dtype=np.float64)
+    return float(np.linalg.norm(C - C_gt)), rotation_error_deg(R, R_gt)

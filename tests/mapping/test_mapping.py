@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from gsplatloc.errors import MapError
-from gsplatloc.mapping import DensifyConfig, DensifyStrategy, GaussianMap, TrainConfig, build_map
+from gsplatloc.mapping import DensifyConfig, GaussianMap, TrainConfig, build_map
 from gsplatloc.mapping.trainer import Trainer, evaluate_views, initial_map, prepare_views, scene_extent
 
 from helpers import TRAIN
@@ -84,10 +84,19 @@ def _interrupt_at(monkeypatch, step: int):
     return real_step
 
 
+def _refines(log: list) -> list[tuple[int, str]]:
+    return [(e["step"], e["event"]) for e in log if e["event"].startswith("refine")]
+
+
 def test_interrupted_training_resumes_to_the_same_map(tiny_scene, tmp_path, monkeypatch):
-    cfg = TrainConfig(iterations=24, max_side=128, feature_max_side=128, device="cpu", checkpoint_every=8,
-                      evaluate=False)
+    """Ctrl-C after two densification rounds (steps 6 and 12, clones and splits), resume:
+    two more rounds run and every tensor, the Gaussian count included, equals the
+    uninterrupted run's with the same seed."""
+    dens = DensifyConfig(refine_start=2, refine_stop=30, refine_every=6, reset_every=10 ** 6, max_gaussians=8000)
+    cfg = TrainConfig(iterations=26, max_side=128, feature_max_side=128, device="cpu", checkpoint_every=8,
+                      evaluate=False, densify=dens)
     ref = build_map(tiny_scene, cfg, out=tmp_path / "ref", progress=False)
+    n_init = min(len(tiny_scene.points), cfg.resolved().max_init_points)
 
     real_step = _interrupt_at(monkeypatch, 13)
     with pytest.raises(KeyboardInterrupt):
@@ -96,10 +105,18 @@ def test_interrupted_training_resumes_to_the_same_map(tiny_scene, tmp_path, monk
     assert not (tmp_path / "run" / "map.ply").exists()  # no half map
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert state["step"] == 13
+    # densification has run (and grown the map) before the interruption
+    before = _refines(state["log"])
+    assert [s for s, _ in before] == [7, 13], before  # logged after the step: refines at steps 6 and 12
+    n_ckpt = state["params"]["means"].shape[0]
+    assert n_ckpt > n_init, (n_ckpt, n_init)
+    assert any("split" in e and not e.startswith("refine: +0 clone, +0 split") for _, e in before), before
     monkeypatch.setattr(Trainer, "train_step", real_step)
     resumed = build_map(tiny_scene, cfg, out=tmp_path / "run", progress=False)
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+    assert len(resumed) == len(ref) != n_ckpt  # and again after it
     for k, v in ref.tensors().items():
+        assert v.shape == resumed.tensors()[k].shape, k
         assert torch.allclose(v, resumed.tensors()[k], atol=1e-5), k
     GaussianMap.load(tmp_path / "run")
 
@@ -129,61 +146,3 @@ def test_scene_without_points_is_a_clear_error(tiny_scene):
     empty = dataclasses.replace(tiny_scene, points=np.zeros((0, 3)), colors=np.zeros((0, 3), np.uint8))
     with pytest.raises(MapError, match="no initial points"):
         build_map(empty, TrainConfig(iterations=2, device="cpu"), progress=False)
-
-
-# ---------------------------------------------------------------------- densification
-
-
-class _Out:
-    def __init__(self, n, grad, radii):
-        self.means2d = torch.zeros(n, 2, requires_grad=True)
-        self.means2d.grad = grad
-        self.visible = radii > 0
-        self.radii = radii
-
-
-def _params(scales, opac):
-    n = len(scales)
-    p = {
-        "means": torch.zeros(n, 3), "quats": torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
-        "log_scales": torch.tensor(scales).log()[:, None].repeat(1, 3).float(),
-        "opacity_logits": torch.logit(torch.tensor(opac)).float(), "sh": torch.zeros(n, 4, 3),
-        "features": torch.arange(n, dtype=torch.float32)[:, None].repeat(1, 64),
-    }
-    p = {k: torch.nn.Parameter(v) for k, v in p.items()}
-    opt = torch.optim.Adam([{"params": [v], "lr": 1e-3, "name": k} for k, v in p.items()])
-    # give every parameter an Adam state, as after a step
-    sum(v.sum() for v in p.values()).backward()
-    opt.step()
-    return p, opt
-
-
-def test_densify_clone_split_prune():
-    # 0: small, high gradient -> clone; 1: large, high gradient -> split; 2: transparent -> pruned; 3: kept
-    p, opt = _params([0.001, 0.05, 0.001, 0.001], [0.5, 0.5, 0.001, 0.5])
-    cfg = DensifyConfig(refine_start=0, refine_stop=3, refine_every=1, reset_every=10 ** 6, max_gaussians=100)
-    st = DensifyStrategy(cfg, scene_extent=1.0)
-    grad = torch.tensor([[1e-3, 0.0], [1e-3, 0.0], [0.0, 0.0], [1e-6, 0.0]])
-    out = _Out(4, grad, torch.tensor([3, 3, 3, 3]))
-    st.step_post_backward(p, opt, out, step=1, width=2, height=2)
-    assert p["means"].shape[0] == 4 + 1 + 2 - 1 - 1  # +clone +2 halves -split original -pruned
-    f = p["features"][:, 0].round().tolist()
-    assert sorted(f) == [0.0, 0.0, 1.0, 1.0, 3.0]  # clone of 0, two halves of 1, 3 kept, 2 gone
-    halves = (p["features"][:, 0].round() == 1.0).nonzero()[:, 0]
-    assert torch.allclose(p["log_scales"][halves].exp(), torch.tensor(0.05 / 1.6), rtol=1e-2)  # Adam moved it a hair
-    for g in opt.param_groups:  # Adam moments follow the surgery
-        st_ = opt.state[g["params"][0]]
-        assert st_["exp_avg"].shape == g["params"][0].shape
-
-
-def test_densify_respects_budget_and_reset():
-    p, opt = _params([0.001] * 10, [0.5] * 10)
-    cfg = DensifyConfig(refine_start=0, refine_stop=3, refine_every=1, reset_every=2, max_gaussians=12)
-    st = DensifyStrategy(cfg, scene_extent=1.0)
-    out = _Out(10, torch.full((10, 2), 1e-3), torch.full((10,), 3))
-    st.step_post_backward(p, opt, out, step=1, width=2, height=2)
-    assert p["means"].shape[0] <= 12
-    n = p["means"].shape[0]
-    out = _Out(n, torch.zeros(n, 2), torch.full((n,), 3))
-    st.step_post_backward(p, opt, out, step=2, width=2, height=2)
-    assert torch.sigmoid(p["opacity_logits"]).max() <= 0.0100001

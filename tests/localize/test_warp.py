@@ -1,0 +1,171 @@
+"""The photometric warp (localize/warp.py): both solvers converge to the true pose on exact
+renders, Fine's reprojection term pulls and is exposed by photometry, and every analytic
+Jacobian equals autograd's in float64."""
+import numpy as np
+import pytest
+import torch
+from torch.autograd.functional import jacobian
+
+from gsplatloc.data.scene import Camera
+from gsplatloc.geometry import camera_center, rotation_from_axis_angle, so3_exp_torch
+from gsplatloc.localize import warp as W
+from gsplatloc.localize.warp import WarpConfig, refine
+from helpers import pose_errors
+
+
+def T(a):
+    return torch.as_tensor(np.asarray(a), dtype=torch.float32)
+
+
+@pytest.fixture(scope="module")
+def exact_room():
+    """The generated room ray-cast at 320x240 and one query pose of its trajectory."""
+    from gsplatloc.synthetic import make_room, render_view, trajectory
+
+    room = make_room(0)
+    cam = Camera(320, 240, 262.5, 262.5, 160.0, 120.0)
+    R, t = trajectory(room, 8, "query", seed=0)[2]
+    q, qdepth = render_view(room, R, t, cam)
+    return room, cam, R, t, q, qdepth
+
+
+# (start rotation offset in degrees, start centre offset in metres, tolerance in metres, degrees).
+# Measured from these starts (4.1 cm / 1.97 deg for GN, 1.5 cm / 0.41 deg for Adam):
+# GN 0.32 mm / 0.0057 deg, Adam 0.40 mm / 0.0095 deg; tolerances about 3x that.
+# The paper's Adam (lr 1e-3, 250 steps) is a local refiner: it gets the smaller start error.
+WARP_CASES = {
+    "gn": ([1.5, -1.0, 0.8], [0.03, -0.02, 0.02], 1.0e-3, 0.015),
+    "adam": ([0.3, -0.2, 0.2], [0.01, -0.01, 0.005], 1.2e-3, 0.025),
+}
+
+
+@pytest.mark.parametrize("solver", ["gn", "adam"])
+def test_warp_refinement_on_exact_renders(solver, exact_room):
+    """Ray-cast reference at a perturbed pose, query at the truth: the warp converges to
+    the true pose (centre AND rotation), not just to a lower loss."""
+    from gsplatloc.synthetic import render_view
+
+    room, cam, R, t, q, _ = exact_room
+    rot_deg, dC, tol_m, tol_deg = WARP_CASES[solver]
+    R0 = rotation_from_axis_angle(np.radians(rot_deg)) @ R
+    t0 = -R0 @ (camera_center(R, t) + np.array(dC))
+    ref, depth = render_view(room, R0, t0, cam)
+    res = refine(T(q) / 255, T(ref) / 255, T(depth), torch.ones(240, 320), T(cam.K), T(R0), T(t0),
+                 WarpConfig(solver=solver))
+    e0 = pose_errors(R0, t0, R, t)
+    e1 = pose_errors(res.R, res.t, R, t)
+    assert e1[0] < tol_m and e1[1] < tol_deg, (e0, e1)
+    # and the objective fell well below the start's (measured: x0.06 GN, x0.35 Adam)
+    assert res.loss < 0.5 * res.initial_loss, (res.loss, res.initial_loss)
+
+
+def test_warp_reprojection_term(exact_room):
+    """Fine's 2D-3D matches as an extra term: exact matches keep the warp at the truth with
+    the photometric loss unchanged; matches consistent with a pose 5 cm off pull the warp
+    there and raise the photometric loss far past the localizer's tolerance (its gate)."""
+    from gsplatloc.synthetic import render_view
+
+    room, cam, R, t, q, qdepth = exact_room
+    R0 = rotation_from_axis_angle(np.radians([1.0, -0.5, 0.5])) @ R
+    t0 = -R0 @ (camera_center(R, t) + np.array([0.02, -0.01, 0.01]))
+    ref, depth = render_view(room, R0, t0, cam)
+    rng = np.random.default_rng(0)
+    v, u = np.nonzero(qdepth > 0)
+    pick = rng.choice(len(u), 300, replace=False)
+    uv = np.stack([u[pick], v[pick]], -1) + 0.5
+    z = qdepth[v[pick], u[pick]]
+    Xc = np.stack([(uv[:, 0] - cam.cx) / cam.fx * z, (uv[:, 1] - cam.cy) / cam.fy * z, z], -1)
+    Xw = (Xc - t) @ R  # world points seen at uv by the true camera
+    args = (T(q) / 255, T(ref) / 255, T(depth), torch.ones(240, 320), T(cam.K), T(R0), T(t0), WarpConfig())
+    plain = refine(*args)
+    good = refine(*args, geo=(Xw, uv))
+    e = pose_errors(good.R, good.t, R, t)
+    assert e[0] < 0.002 and e[1] < 0.05, e
+    assert good.photometric <= 1.1 * plain.photometric + 1e-6
+    # the same points seen by a camera 5 cm to the side
+    C_bad = camera_center(R, t) + np.array([0.05, 0.0, 0.0])
+    t_bad = -R @ C_bad
+    Xb = Xw @ R.T + t_bad
+    uv_bad = np.stack([cam.fx * Xb[:, 0] / Xb[:, 2] + cam.cx, cam.fy * Xb[:, 1] / Xb[:, 2] + cam.cy], -1)
+    bad = refine(*args, geo=(Xw, uv_bad))
+    e_bad = pose_errors(bad.R, bad.t, R, t)
+    assert e_bad[0] > 0.01, e_bad  # pulled toward the wrong pose ...
+    assert bad.photometric > 1.25 * plain.photometric, (bad.photometric, plain.photometric)  # ... exposed
+
+
+# ---------------------------------------------------------------------- analytic Jacobians vs autograd
+
+F64 = torch.float64
+
+
+def _camera_points(n: int, K: torch.Tensor, width: int, height: int, margin: float, seed: int = 0):
+    """n camera points [n,3] at depths 1..3 that project at least ``margin`` px inside."""
+    g = torch.Generator().manual_seed(seed)
+    uv = torch.rand(n, 2, generator=g, dtype=F64) * torch.tensor([width - 2 * margin, height - 2 * margin],
+                                                                  dtype=F64) + margin
+    z = 1.0 + 2.0 * torch.rand(n, generator=g, dtype=F64)
+    return torch.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], -1)
+
+
+def _left_increment(d: torch.Tensor, R: torch.Tensor, t: torch.Tensor):
+    """The solvers' update: the pose left-multiplied by exp(d) with d = (v, w)."""
+    dR = so3_exp_torch(d[3:6])
+    return dR @ R, dR @ t + d[:3]
+
+
+K64 = torch.tensor([[50.0, 0, 32.0], [0, 52.0, 24.0], [0, 0, 1]], dtype=F64)
+POSE = (so3_exp_torch(torch.tensor([0.01, -0.02, 0.015], dtype=F64)), torch.tensor([0.01, 0.02, -0.01], dtype=F64))
+
+
+def test_projection_jacobian_matches_autograd():
+    X = _camera_points(30, K64, 64, 48, margin=4.0)
+    fx, fy = K64[0, 0], K64[1, 1]
+
+    def uv(d):
+        Xq = X @ so3_exp_torch(d[3:6]).T + d[:3]
+        return torch.stack([fx * Xq[:, 0] / Xq[:, 2] + K64[0, 2], fy * Xq[:, 1] / Xq[:, 2] + K64[1, 2]], -1)
+
+    ref = jacobian(uv, torch.zeros(6, dtype=F64))  # [M,2,6]
+    got = W._projection_jacobian(X, 1.0 / X[:, 2], fx, fy)
+    assert got.shape == ref.shape == (30, 2, 6)
+    torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("ab", [(0.0, 0.0), (0.1, 0.05)], ids=["unit-gain", "gain-and-bias"])
+def test_photometric_jacobian_matches_autograd(ab):
+    """d(residual)/d(v, w, log gain, bias) of `_residuals` on a query whose colours are
+    linear in the pixel position (so its central-difference gradients are the exact
+    derivative of the bilinear sampling), at a pose away from the reference."""
+    H, Wd = 48, 64
+    yy, xx = torch.meshgrid(torch.arange(H, dtype=F64), torch.arange(Wd, dtype=F64), indexing="ij")
+    q = torch.stack([0.01 * xx + 0.02 * yy + 0.1, -0.015 * xx + 0.005 * yy + 0.9, 0.003 * xx - 0.01 * yy + 0.5])[None]
+    X = _camera_points(40, K64, Wd, H, margin=6.0)
+    ref_colours = torch.rand(40, 3, generator=torch.Generator().manual_seed(1), dtype=F64)
+    level = W._Level(K64, Wd, H, torch.cat([q, W._gradients(q)], 1), X, ref_colours)
+    Rrel, trel = POSE
+    ab = torch.tensor(ab, dtype=F64)
+    r, J, ok = W._residuals(level, Rrel, trel, ab)
+    assert bool(ok.all()) and J.shape == (40, 3, 8)
+
+    def residuals(d):
+        R, t = _left_increment(d, Rrel, trel)
+        return W._residuals(level, R, t, ab + d[6:8], jacobian=False)[0]
+
+    torch.testing.assert_close(residuals(torch.zeros(8, dtype=F64)), r)
+    ref = jacobian(residuals, torch.zeros(8, dtype=F64))
+    torch.testing.assert_close(J[..., :6], ref[..., :6], rtol=1e-9, atol=1e-11)  # pose
+    torch.testing.assert_close(J[..., 6:], ref[..., 6:], rtol=1e-9, atol=1e-11)  # log gain, bias
+
+
+def test_reprojection_jacobian_matches_autograd():
+    X = _camera_points(25, K64, 64, 48, margin=2.0, seed=2)
+    uv_obs = torch.rand(25, 2, generator=torch.Generator().manual_seed(3), dtype=F64) * 40
+    geo = W._Geo(X, uv_obs, sigma=1.7)
+    Rrel, trel = POSE
+    r, J = W._geo_residuals(geo, K64, Rrel, trel)
+
+    def residuals(d):
+        return W._geo_residuals(geo, K64, *_left_increment(d, Rrel, trel), jacobian=False)[0]
+
+    torch.testing.assert_close(residuals(torch.zeros(6, dtype=F64)), r)
+    torch.testing.assert_close(J, jacobian(residuals, torch.zeros(6, dtype=F64)), rtol=1e-10, atol=1e-10)

@@ -1,0 +1,116 @@
+"""Landmarks: XFeat keypoints of the mapping images lifted with the map's depth,
+verified and fused over views, stored beside the map, and what Coarse matches."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from gsplatloc.errors import GsplatlocError, MapError
+from gsplatloc.evaluation.metrics import pose_error
+from gsplatloc.features import get_extractor
+from gsplatloc.localize import Localizer, LocalizerConfig
+from gsplatloc.mapping import GaussianMap
+from gsplatloc.mapping.landmarks import LANDMARKS_FILE, LandmarkConfig, Landmarks, build_landmarks
+
+
+@pytest.fixture(scope="module")
+def landmarks(room_map, room_scene):
+    gm = room_map[0]
+    return build_landmarks(gm, room_scene.mapping, get_extractor("cpu"), max_side=256, progress=False)
+
+
+def test_landmarks_lie_on_the_true_surfaces(landmarks, room_scene):
+    """Against the generated room's exact depth: landmarks visible in a mapping view sit
+    on the surface that view sees (relative depth error), and they are few and fused."""
+    lm = landmarks
+    meta = lm.meta
+    assert 0 < meta["landmarks"] <= meta["verified"] <= meta["detected"]
+    assert len(lm) == meta["landmarks"] and lm.desc.shape == (len(lm), 64)
+    assert torch.allclose(lm.desc.norm(dim=1), torch.ones(len(lm)), atol=1e-4)
+    assert int(lm.support.min()) >= LandmarkConfig().min_support
+    errs = []
+    xyz = lm.xyz.double().numpy()
+    for f in room_scene.mapping[::4]:
+        f = f.with_max_side(256)
+        depth = f.load_depth()
+        cam = f.camera
+        Xc = xyz @ f.R.T + f.t
+        z = Xc[:, 2]
+        uv = (Xc @ cam.K.T)[:, :2] / np.maximum(z, 1e-9)[:, None]
+        ok = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        d = depth[uv[ok, 1].astype(int), uv[ok, 0].astype(int)]
+        vis = (d > 0) & (z[ok] < 1.1 * d)  # seen (not behind another surface)
+        errs.append(np.abs(z[ok][vis] - d[vis]) / d[vis])
+    errs = np.concatenate(errs)
+    assert len(errs) > 200
+    # measured on this 400-iteration map: median 0.6 %, 90th percentile 2.6 %
+    assert np.median(errs) < 0.015 and np.percentile(errs, 90) < 0.06, (np.median(errs), np.percentile(errs, 90))
+
+
+def test_merging_removes_duplicates(room_map, room_scene):
+    """The same point detected in several views becomes one landmark: more landmarks
+    without merging, and none of the merged set has a twin in its voxel."""
+    gm = room_map[0]
+    ext = get_extractor("cpu")
+    frames = room_scene.mapping[:8]
+    merged = build_landmarks(gm, frames, ext, 256, LandmarkConfig(), progress=False)
+    unmerged = build_landmarks(gm, frames, ext, 256, LandmarkConfig(merge_similarity=1.01), progress=False)
+    assert len(unmerged) > len(merged) > 0
+
+
+def test_save_load_and_map_round_trip(room_map, landmarks, tmp_path):
+    gm = room_map[0]
+    dst = tmp_path / "map"
+    shutil.copytree(room_map[1], dst)
+    with_lm = GaussianMap(**gm.tensors(), meta=dict(gm.meta), landmarks=landmarks)
+    with_lm.save(dst)
+    meta = json.loads((dst / "map.json").read_text())
+    assert meta["landmarks"]["count"] == len(landmarks) and meta["landmarks"]["file"] == LANDMARKS_FILE
+    back = GaussianMap.load(dst)
+    assert back.landmarks is not None and len(back.landmarks) == len(landmarks)
+    assert torch.allclose(back.landmarks.xyz, landmarks.xyz)
+    assert torch.allclose(back.landmarks.desc, landmarks.desc, atol=2e-3)  # stored as float16
+    # a truncated landmarks file is a clear error, not a silent fallback
+    p = dst / LANDMARKS_FILE
+    p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    with pytest.raises(MapError, match="landmarks"):
+        GaussianMap.load(dst)
+    # saving a map without landmarks removes a stale file
+    GaussianMap(**gm.tensors(), meta=dict(gm.meta)).save(dst)
+    assert not p.exists() and GaussianMap.load(dst).landmarks is None
+
+
+def test_coarse_with_landmarks_recovers_the_poses(room_map, room_scene, landmarks):
+    gm = room_map[0]
+    with_lm = GaussianMap(**gm.tensors(), meta=dict(gm.meta), landmarks=landmarks)
+    loc_l = Localizer(with_lm, "cpu")
+    loc_g = Localizer(with_lm, "cpu", LocalizerConfig(coarse_targets="gaussians"))
+    assert loc_l.coarse_targets == "landmarks" and loc_g.coarse_targets == "gaussians"
+    el, eg = [], []
+    for f in room_scene.queries:
+        for loc, errs in ((loc_l, el), (loc_g, eg)):
+            r = loc.localize(f.load_image(), f.camera.K, variant="coarse")
+            assert r.localized, r.reason
+            errs.append(pose_error(r.R, r.t, f.R, f.t))
+    tl = np.median([e[0] for e in el])
+    rl = np.median([e[1] for e in el])
+    tg = np.median([e[0] for e in eg])
+    # measured: landmarks 3-5 cm / ~1 deg, Gaussians ~9 cm / 1.7 deg on this short map
+    assert tl < 0.08 and rl < 2.0, (tl, rl)
+    assert tl < tg, (tl, tg)
+
+
+def test_maps_without_landmarks_use_the_gaussians(room_map):
+    gm = room_map[0]
+    plain = GaussianMap(**gm.tensors(), meta=dict(gm.meta))
+    assert Localizer(plain, "cpu").coarse_targets == "gaussians"
+    with pytest.raises(GsplatlocError, match="no landmarks"):
+        Localizer(plain, "cpu", LocalizerConfig(coarse_targets="landmarks"))
+
+
+def test_landmarks_load_returns_none_without_a_file(tmp_path):
+    assert Landmarks.load(tmp_path) is None
