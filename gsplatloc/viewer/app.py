@@ -473,11 +473,12 @@ class Viewer:
     # ------------------------------------------------------------------ panel
     def _build_gui(self) -> None:
         gui = self.server.gui
-        with gui.add_folder("Map"):
+        with gui.add_folder("Map", order=0):
             self._splat_md = gui.add_markdown(self._splat_text())
             self._feature_box = gui.add_checkbox("Colour by descriptor (PCA)", initial_value=False,
                                                  hint="the first 3 principal components of the 64-D features as RGB")
-            self._cut_slider = gui.add_slider("Cut above height", min=0.0, max=1.0, step=0.01, initial_value=min(self._cut, 1.0),
+            self._cut_slider = gui.add_slider("Cut above height", min=0.0, max=1.0, step=0.01,
+                                              initial_value=min(self._cut, 1.0),
                                               hint="hide Gaussians above this fraction of the map's height")
             cams = gui.add_checkbox("Mapping cameras", initial_value=True)
             gts = gui.add_checkbox("Query ground truth", initial_value=True)
@@ -496,11 +497,11 @@ class Viewer:
         self._cut_slider.on_update(on_cut)
         cams.on_update(lambda _e: setattr(self.handles["/cameras/mapping"], "visible", cams.value))
         gts.on_update(lambda _e: setattr(self.handles["/queries/gt"], "visible", gts.value))
-        self._est_folder = gui.add_folder("Estimates")
+        self._est_folder = gui.add_folder("Estimates", order=2)
         with self._est_folder:
             gui.add_markdown("frusta per variant; lines to the ground truth coloured by error "
                              "(green <= 1 cm / 1 deg, red >= 10 cm / 5 deg); red ground truth: not localized")
-        with gui.add_folder("Query"):
+        with gui.add_folder("Query", order=1):
             self._query_dd = gui.add_dropdown("query", [NONE] + list(self.queries), initial_value=NONE)
             self._variant_dd = gui.add_dropdown("variant", [NONE], initial_value=NONE)
             self._info = gui.add_markdown("click a query's frustum, or pick it above")

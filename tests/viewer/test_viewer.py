@@ -4,7 +4,6 @@ the panel and the live hook through its Python API, then the page in headless Ch
 from __future__ import annotations
 
 import math
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -17,12 +16,6 @@ from gsplatloc.viewer.app import FAILED_COLOR, GT_COLOR, Viewer  # noqa: E402
 from gsplatloc.viewer.splats import select_splats  # noqa: E402
 
 CHROMIUM = Path("/usr/bin/chromium")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def same_rotation(wxyz, R_c2w) -> bool:
@@ -54,7 +47,7 @@ def room_run(room_scene, room_localizer, tmp_path_factory):
 def viewer(room_map, room_scene, room_run):
     out, _, _ = room_run
     v = Viewer(room_map[1], scene=room_scene, poses=[f"coarse={out / 'POSES.txt'}"], report=out / "REPORT.json",
-               host="127.0.0.1", port=free_port())
+               host="127.0.0.1", port=0)
     yield v
     v.close()
 
@@ -77,7 +70,7 @@ def test_splats_served(viewer, room_map):
 
 def test_level_of_detail(room_map):
     gmap = room_map[0]
-    with Viewer(gmap, port=free_port(), max_splats=500) as v:
+    with Viewer(gmap, port=0, max_splats=500) as v:
         h = v.handles["/map/gaussians"]
         assert h.buffer.shape[0] == 500
         op = gmap.opacities.numpy()
