@@ -437,7 +437,9 @@ class Viewer:
         base = f"/estimates/{_safe(est.variant)}"
         color = VARIANT_COLORS.get(est.variant) or _EXTRA_COLORS[len(self.estimates) % len(_EXTRA_COLORS)]
         if est.localized and est.R is not None:
-            h = self._frustum(f"{base}/{q.key}", est.R, est.t, q.K, q.width, q.height, color)
+            # a query without ground truth shows its image on the estimate's frustum
+            thumb = self._thumb(q.image) if q.R is None and q.image is not None else None
+            h = self._frustum(f"{base}/{q.key}", est.R, est.t, q.K, q.width, q.height, color, image=thumb)
             h.on_click(lambda _e, n=est.name, v=est.variant: self.select_query(n, v))
             if q.R is not None:
                 seg = np.stack([camera_center(est.R, est.t), camera_center(q.R, q.t)])[None].astype(np.float32)

@@ -139,6 +139,7 @@ def test_live_hook(viewer, room_scene):
     img = f.load_image()
     viewer.add_estimate("phone.jpg", f.R, f.t, variant="live", K=f.K, image=img)
     assert "phone.jpg" in viewer._query_dd.options
+    assert viewer.handles[f"/estimates/live/{viewer.queries['phone.jpg'].key}"].image is not None
     assert np.isnan(viewer.estimates["live"]["phone.jpg"].translation_cm)  # no ground truth
     assert viewer.select_query("phone.jpg", "live")["rendered"]
     viewer.add_estimate("phone.jpg", None, None, variant="live", reason="too few PnP inliers")
