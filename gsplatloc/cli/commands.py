@@ -199,3 +199,17 @@ def cmd_view(args: argparse.Namespace) -> int:
     finally:
         viewer.close()
     return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """``gsplatloc serve MAP``: the HTTP service (docs/service.md); needs the serve extra."""
+    from ..serve import ServeConfig, require_serve_packages
+
+    require_serve_packages()
+    from ..serve import run_server
+
+    cfg = ServeConfig(host=args.host, port=args.port, variant=args.variant, device=args.device,
+                      max_queue=args.max_queue, max_image_mb=args.max_image_mb, request_timeout_s=args.timeout,
+                      session_ttl_s=args.session_ttl)
+    run_server(Path(args.map), cfg)
+    return 0

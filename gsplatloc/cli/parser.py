@@ -6,6 +6,7 @@
     gsplatloc demo [--out DIR] [--scene SCENE]
     gsplatloc make-scene OUT [--seed N]
     gsplatloc sfm PHOTOS_DIR|VIDEO --out SCENE
+    gsplatloc serve MAP [--host H] [--port P] [--variant V] [--max-queue N] [--max-image-mb M]
     gsplatloc view MAP [--scene SCENE] [--poses [VARIANT=]POSES.txt] [--report REPORT.json] [--port 8080]
 
 Bad input prints one line ``error: ...`` and exits with status 2.
@@ -112,6 +113,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cut", type=float, default=1.0, help="hide Gaussians above this fraction of the height (0..1)")
     p.add_argument("--device", default="cpu", help="device for the query panel's renders")
     _add_scene_options(p)
+
+    p = sub.add_parser("serve", help="localization as an HTTP service (docs/service.md)")
+    p.add_argument("map", type=Path)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--variant", choices=VARIANTS, default="base", help="variant of requests that name none")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--max-queue", type=_positive_int, default=8, help="requests waiting for the worker; more: 503")
+    p.add_argument("--max-image-mb", type=float, default=20.0, help="larger uploads are refused (413)")
+    p.add_argument("--timeout", type=float, default=30.0, help="per-request time limit in seconds (504)")
+    p.add_argument("--session-ttl", type=float, default=60.0, help="seconds a tracking session lives unseen")
     return parser
 
 

@@ -1,0 +1,79 @@
+"""Helpers of the service tests: encoded uploads, pose errors of a response, a slowed localizer."""
+from __future__ import annotations
+
+import io
+import struct
+import threading
+import time
+import zlib
+
+import numpy as np
+
+from gsplatloc.geometry import quat_to_rotmat
+
+
+def encode(img: np.ndarray, fmt: str = "PNG", **kw) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, fmt, **kw)
+    return buf.getvalue()
+
+
+def intrinsics(K) -> str:
+    K = np.asarray(K)
+    return f"{K[0, 0]:.10g},{K[1, 1]:.10g},{K[0, 2]:.10g},{K[1, 2]:.10g}"
+
+
+def form(frame_or_img, K=None, fmt="PNG", name=None, **fields):
+    """(files, data) of a POST /v1/localize for a scene frame (or an image and K)."""
+    if K is None:
+        img, K, name = frame_or_img.load_image(), frame_or_img.camera.K, name or frame_or_img.name
+    else:
+        img = frame_or_img
+    data = {"intrinsics": intrinsics(K), **{k: v for k, v in fields.items() if v is not None}}
+    mime = "image/png" if fmt == "PNG" else "image/jpeg"
+    return {"image": (name or "query.png", encode(img, fmt), mime)}, data
+
+
+def response_errors(body: dict, R_gt, t_gt) -> tuple[float, float]:
+    """(camera-centre distance, rotation degrees) of a localize response against a pose."""
+    from scipy.spatial.transform import Rotation
+
+    R = quat_to_rotmat(np.array(body["qvec"]))
+    t = np.array(body["tvec"])
+    C, C_gt = -R.T @ t, -np.asarray(R_gt).T @ np.asarray(t_gt)
+    assert np.allclose(C, body["center"], atol=1e-6)
+    ang = np.degrees(Rotation.from_matrix(R @ np.asarray(R_gt).T).magnitude())
+    return float(np.linalg.norm(C - C_gt)), float(ang)
+
+
+def png_header_only(width: int, height: int) -> bytes:
+    """A PNG whose header claims width x height pixels, with almost no data (a
+    decompression bomb as far as the header goes)."""
+    def chunk(kind: bytes, payload: bytes) -> bytes:
+        return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + \
+        chunk(b"IEND", b"")
+
+
+class SlowLocalizer:
+    """A real localizer whose ``localize`` first waits ``delay`` seconds (and can be held
+    by clearing ``gate``); every other attribute is the wrapped localizer's."""
+
+    def __init__(self, loc, delay: float = 0.0):
+        self._loc, self.delay = loc, delay
+        self.gate = threading.Event()
+        self.gate.set()
+        self.calls = 0
+
+    def localize(self, *a, **kw):
+        self.calls += 1
+        self.gate.wait(30)
+        time.sleep(self.delay)
+        return self._loc.localize(*a, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self._loc, name)

@@ -1,0 +1,84 @@
+"""Sessions over real HTTP: a camera moving along the generated room's query trajectory is
+tracked (constant-velocity prior + Base + photometric check), a jump loses the track and
+relocalizes with Coarse, sessions expire after their TTL and are bounded in number."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from serve_helpers import form, response_errors
+
+
+@pytest.fixture(scope="module")
+def walk(room_scene):
+    """Frames rendered along the scene's query loop, sampled densely (180 per loop:
+    about 2 cm and 2 deg apart): [(image, R, t)] for 6 consecutive frames and one far away."""
+    import json
+
+    from gsplatloc.synthetic import render_view, room_of_scene
+    from gsplatloc.synthetic.generate import trajectory
+
+    seed = json.loads((room_scene.root / "scene.json").read_text())["seed"]
+    room = room_of_scene(room_scene.root)
+    poses = trajectory(room, 180, "query", seed)
+    cam = room_scene.queries[0].camera
+    picks = [10, 11, 12, 13, 14, 15, 100]  # the last: half the loop away
+    return [(render_view(room, *poses[i], cam)[0], *poses[i]) for i in picks], cam.K
+
+
+def _post(client, img, K, **fields):
+    files, data = form(img, K, **fields)
+    r = client.post("/v1/localize", files=files, data=data)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, walk):
+    frames, K = walk
+    modes, errs, times = [], [], []
+    for img, R, t in frames[:6]:
+        body = _post(client, img, K, session="walk-1")
+        assert body["localized"], body
+        modes.append(body["session"]["mode"])
+        errs.append(response_errors(body, R, t))
+        times.append(body["timing_s"]["total"])
+    assert modes == ["relocalized"] + ["tracked"] * 5, modes
+    assert all(dt < 0.03 and dr < 0.6 for dt, dr in errs), errs
+    first = _post(client, frames[0][0], K, session="walk-1-check")
+    assert first["session"]["new"] and first["session"]["relocalize_reason"] == "new session"
+    # the camera jumps half a loop: the predicted pose fails verification, Coarse relocalizes
+    img, R, t = frames[6]
+    body = _post(client, img, K, session="walk-1")
+    s = body["session"]
+    assert s["mode"] == "relocalized" and "tracking failed" in s["relocalize_reason"], s
+    assert s["track_ncc"] < s["track_threshold"]
+    assert body["localized"] and response_errors(body, R, t)[0] < 0.03
+    assert s["frame"] == 7 and s["tracked_frames"] == 5 and s["relocalized_frames"] == 2
+    # the history restarted at the jump: the next frame near it is tracked again
+    body = _post(client, img, K, session="walk-1")
+    assert body["session"]["mode"] == "tracked" and response_errors(body, R, t)[0] < 0.03
+    text = client.get("/metrics").text
+    assert 'gsplatloc_session_frames_total{mode="tracked"}' in text
+
+
+def test_sessions_expire_and_are_bounded(room_localizer, walk):
+    import httpx
+
+    from gsplatloc.serve import ServeConfig, ServerThread, create_app
+
+    frames, K = walk
+    app = create_app(room_localizer, ServeConfig(warmup=False, session_ttl_s=0.5, max_sessions=2))
+    with ServerThread(app) as srv, httpx.Client(base_url=srv.url, timeout=60.0) as c:
+        img = frames[0][0]
+        assert _post(c, img, K, session="a", variant="coarse")["session"]["new"]
+        b = _post(c, frames[1][0], K, session="a")
+        assert not b["session"]["new"] and b["session"]["mode"] == "tracked"
+        time.sleep(1.0)  # longer than the TTL
+        b = _post(c, frames[2][0], K, session="a", variant="coarse")
+        assert b["session"]["new"] and b["session"]["mode"] == "relocalized" and b["session"]["frame"] == 1
+        assert app.state.sessions.expired == 1
+        for sid in ("b", "c"):
+            _post(c, img, K, session=sid, variant="coarse")
+        assert len(app.state.sessions) == 2 and app.state.sessions.evicted == 1  # "a" was the oldest
+        assert "gsplatloc_sessions_active 2.0" in c.get("/metrics").text
