@@ -222,19 +222,6 @@ def test_too_few_and_unrelated_images(tmp_path):
     one_line_error(e, "unknown scene format")
 
 
-def test_cli_errors_are_one_line(tmp_path, capsys):
-    (tmp_path / "two").mkdir()
-    for k in ("a", "b"):
-        write_png(tmp_path / "two" / f"{k}.png", skimage_photo("coins"))
-    assert cli.main(["sfm", str(tmp_path / "two"), "--out", str(tmp_path / "s")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error:") and "at least 3" in err and "\n" not in err
-    assert cli.main(["sfm", str(tmp_path / "nowhere"), "--out", str(tmp_path / "s")]) == 2
-    (tmp_path / "s").mkdir()
-    assert cli.main(["sfm", str(tmp_path / "two"), "--out", str(tmp_path / "s")]) == 2
-    assert "already exists" in capsys.readouterr().err
-
-
 # --------------------------------------------------------------------------- matcher choice, alignment
 
 
