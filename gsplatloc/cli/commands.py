@@ -191,6 +191,13 @@ def cmd_view(args: argparse.Namespace) -> int:
                     max_splats=args.max_splats, cut=args.cut, device=resolve_device(args.device))
     print(f"viewer: {viewer.url} ({len(viewer.splats)} of {viewer.splats.num_total} Gaussians); Ctrl-C to stop",
           flush=True)
+    import signal
+
+    def _stop(*_):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _stop)  # kill / a service manager: close the server as Ctrl-C does
+    signal.signal(signal.SIGINT, _stop)  # also when started in the background with SIGINT ignored
     try:
         while True:
             time.sleep(1.0)
