@@ -38,15 +38,22 @@ def _uvicorn_config(app, config: ServeConfig, log_level: str):
                           log_config=None)
 
 
-def setup_logging(level: int = logging.INFO) -> None:
-    """One line per record on stderr (the request records are JSON already)."""
+def setup_logging(level: int = logging.INFO) -> Optional[logging.Handler]:
+    """One line per record on stderr (the request records are JSON already); returns the
+    handler added (None when the logger has one already)."""
     lg = logging.getLogger("gsplatloc.serve")
-    if not lg.handlers:
-        h = logging.StreamHandler(sys.stderr)
-        h.setFormatter(logging.Formatter("%(message)s"))
-        lg.addHandler(h)
-        lg.setLevel(level)
-        lg.propagate = False
+    if lg.handlers:
+        return None
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(logging.Formatter("%(message)s"))
+    lg.addHandler(h)
+    lg.setLevel(level)
+    return h
+
+
+def _remove_handler(h: Optional[logging.Handler]) -> None:
+    if h is not None:
+        logging.getLogger("gsplatloc.serve").removeHandler(h)
 
 
 def run_server(localizer_or_map, config: Optional[ServeConfig] = None, ready_message: bool = True) -> None:
@@ -57,8 +64,8 @@ def run_server(localizer_or_map, config: Optional[ServeConfig] = None, ready_mes
     from .app import create_app
 
     config = config or ServeConfig()
-    setup_logging()
     sock = _bind(config.host, config.port)  # before the map loads: a port in use fails at once
+    handler = setup_logging()
     try:
         app = create_app(localizer_or_map, config)
         info = app.state.map_info
@@ -73,6 +80,7 @@ def run_server(localizer_or_map, config: Optional[ServeConfig] = None, ready_mes
             pass
     finally:
         sock.close()
+        _remove_handler(handler)
 
 
 class ServerThread:

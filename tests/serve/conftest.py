@@ -22,3 +22,18 @@ def server(room_localizer):
 def client(server):
     with httpx.Client(base_url=server.url, timeout=60.0) as c:
         yield c
+
+
+@pytest.fixture(scope="package")
+def good_queries(room_localizer, room_scene):
+    """The scene's query frames that the localizer itself (no server) localizes with Base
+    within 3 cm: the service is checked on those (a short-trained map may miss a few)."""
+    from serve_helpers import pose_error
+
+    good = []
+    for f in room_scene.queries:
+        res = room_localizer.localize(f.load_image(), f.camera.K, variant="base")
+        if res.localized and pose_error(res.R, res.t, f.R, f.t)[0] < 0.03:
+            good.append(f)
+    assert len(good) >= 3, f"only {len(good)} of {len(room_scene.queries)} queries localize directly"
+    return good

@@ -36,16 +36,22 @@ def form(frame_or_img, K=None, fmt="PNG", name=None, **fields):
     return {"image": (name or "query.png", encode(img, fmt), mime)}, data
 
 
-def response_errors(body: dict, R_gt, t_gt) -> tuple[float, float]:
-    """(camera-centre distance, rotation degrees) of a localize response against a pose."""
+def pose_error(R, t, R_gt, t_gt) -> tuple[float, float]:
+    """(camera-centre distance, rotation degrees) of a world-to-camera pose against another."""
     from scipy.spatial.transform import Rotation
 
-    R = quat_to_rotmat(np.array(body["qvec"]))
-    t = np.array(body["tvec"])
+    R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
     C, C_gt = -R.T @ t, -np.asarray(R_gt).T @ np.asarray(t_gt)
-    assert np.allclose(C, body["center"], atol=1e-6)
     ang = np.degrees(Rotation.from_matrix(R @ np.asarray(R_gt).T).magnitude())
     return float(np.linalg.norm(C - C_gt)), float(ang)
+
+
+def response_errors(body: dict, R_gt, t_gt) -> tuple[float, float]:
+    """:func:`pose_error` of a localize response (whose ``center`` must match its pose)."""
+    R = quat_to_rotmat(np.array(body["qvec"]))
+    t = np.array(body["tvec"])
+    assert np.allclose(-R.T @ t, body["center"], atol=1e-6)
+    return pose_error(R, t, R_gt, t_gt)
 
 
 def png_header_only(width: int, height: int) -> bytes:

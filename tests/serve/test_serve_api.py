@@ -10,8 +10,8 @@ import numpy as np
 from serve_helpers import encode, form, intrinsics, png_header_only, response_errors
 
 
-def test_localize_returns_the_true_pose(client, room_scene):
-    for f in room_scene.queries[:2]:
+def test_localize_returns_the_true_pose(client, good_queries):
+    for f in good_queries[:2]:
         files, data = form(f)
         r = client.post("/v1/localize", files=files, data=data, headers={"X-Request-ID": f"gt-{f.name}"})
         assert r.status_code == 200, r.text
@@ -29,8 +29,8 @@ def test_localize_returns_the_true_pose(client, room_scene):
             set(body["timing_s"])
 
 
-def test_jpeg_and_variants(client, room_scene):
-    f = room_scene.queries[1]
+def test_jpeg_and_variants(client, good_queries):
+    f = good_queries[1]
     for variant, tol in (("coarse", 0.15), ("fine", 0.03)):
         files, data = form(f, fmt="JPEG", variant=variant)
         files["image"] = ("q.jpg", encode(f.load_image(), "JPEG", quality=95), "image/jpeg")
@@ -39,10 +39,10 @@ def test_jpeg_and_variants(client, room_scene):
         assert response_errors(body, f.R, f.t)[0] < tol
 
 
-def test_prior_is_refined(client, room_scene):
+def test_prior_is_refined(client, good_queries):
     from gsplatloc.geometry import rotation_from_axis_angle, rotmat_to_quat
 
-    f = room_scene.queries[0]
+    f = good_queries[0]
     R0 = rotation_from_axis_angle(np.array([0.0, 0.03, 0.0])) @ f.R
     C0 = f.center + np.array([0.05, -0.03, 0.02])
     t0 = -R0 @ C0
@@ -135,8 +135,8 @@ def _bad_cases(f):
     ]
 
 
-def test_bad_inputs_are_4xx_and_the_server_keeps_serving(client, room_scene):
-    f = room_scene.queries[2]
+def test_bad_inputs_are_4xx_and_the_server_keeps_serving(client, good_queries):
+    f = good_queries[-1]
     good_files, good_data = form(f, variant="coarse")
     for what, files, data, status, needle in _bad_cases(f):
         r = client.post("/v1/localize", files=files, data=data) if files else client.post("/v1/localize", data=data)
@@ -153,10 +153,10 @@ def test_bad_inputs_are_4xx_and_the_server_keeps_serving(client, room_scene):
     assert "gsplatloc_requests_total{endpoint=\"/v1/localize\",outcome=\"bad_request\"}" in text
 
 
-def test_concurrent_clients_get_their_own_answers(server, room_scene):
+def test_concurrent_clients_get_their_own_answers(server, good_queries):
     import httpx
 
-    frames = room_scene.queries
+    frames = good_queries
     centres = np.array([f.center for f in frames])
     assert np.min([np.linalg.norm(a - b) for i, a in enumerate(centres) for b in centres[i + 1:]]) > 0.1
     jobs = [(i, r) for r in range(2) for i in range(len(frames))]

@@ -31,7 +31,7 @@ def test_port_in_use_is_one_error_line(room_map, capsys):
     assert len(err) == 1 and err[0].startswith("error: cannot listen"), err
 
 
-def test_serve_command_runs_a_real_server(room_map, room_scene):
+def test_serve_command_runs_a_real_server(room_map, good_queries):
     from serve_helpers import form, response_errors
 
     with socket.socket() as s:
@@ -54,7 +54,7 @@ def test_serve_command_runs_a_real_server(room_map, room_scene):
                 pass
             assert time.monotonic() < t_end, "server did not come up"
             time.sleep(0.2)
-        f = room_scene.queries[4]
+        f = good_queries[0]
         files, data = form(f)
         body = httpx.post(url + "/v1/localize", files=files, data=data, timeout=60).json()
         assert body["localized"] and body["variant"] == "coarse" and body["map"] == room_map[1].name

@@ -7,10 +7,10 @@ import pytest
 from serve_helpers import encode, response_errors
 
 
-def test_client_localizes_paths_and_arrays(server, room_scene, tmp_path):
+def test_client_localizes_paths_and_arrays(server, good_queries, tmp_path):
     from gsplatloc.client import Client
 
-    f = room_scene.queries[3]
+    f = good_queries[-1]
     img = f.load_image()
     path = tmp_path / "q.jpg"
     path.write_bytes(encode(img, "JPEG", quality=95))
@@ -27,10 +27,10 @@ def test_client_localizes_paths_and_arrays(server, room_scene, tmp_path):
         assert r2["localized"] and response_errors(r2, f.R, f.t)[0] < 0.03
 
 
-def test_client_raises_service_errors(server, room_scene):
+def test_client_raises_service_errors(server, good_queries):
     from gsplatloc.client import Client, ServiceError
 
-    f = room_scene.queries[3]
+    f = good_queries[-1]
     with Client(server.url) as c:
         with pytest.raises(ServiceError) as e:
             c.localize(b"not an image", f.camera.K)

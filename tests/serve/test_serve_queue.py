@@ -18,13 +18,13 @@ def _wait(cond, timeout=30.0):
         time.sleep(0.01)
 
 
-def test_full_queue_is_503_with_retry_after(room_localizer, room_scene):
+def test_full_queue_is_503_with_retry_after(room_localizer, good_queries):
     from gsplatloc.serve import ServeConfig, ServerThread, create_app
 
     slow = SlowLocalizer(room_localizer)
     app = create_app(slow, ServeConfig(warmup=False, max_queue=1))
     worker = app.state.worker
-    files, data = form(room_scene.queries[0], variant="coarse")
+    files, data = form(good_queries[0], variant="coarse")
     results = {}
 
     def post(key):
@@ -56,12 +56,12 @@ def test_full_queue_is_503_with_retry_after(room_localizer, room_scene):
         assert 'gsplatloc_requests_total{endpoint="/v1/localize",outcome="queue_full"} 1.0' in text
 
 
-def test_request_over_its_time_limit_is_504(room_localizer, room_scene):
+def test_request_over_its_time_limit_is_504(room_localizer, good_queries):
     from gsplatloc.serve import ServeConfig, ServerThread, create_app
 
     slow = SlowLocalizer(room_localizer, delay=1.5)
     app = create_app(slow, ServeConfig(warmup=False, request_timeout_s=0.5))
-    files, data = form(room_scene.queries[0], variant="coarse")
+    files, data = form(good_queries[0], variant="coarse")
     with ServerThread(app) as srv, httpx.Client(base_url=srv.url, timeout=60.0) as c:
         r = c.post("/v1/localize", files=files, data=data)
         assert r.status_code == 504 and "timed out" in r.json()["error"], r.text

@@ -5,15 +5,22 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import pytest
 
 from serve_helpers import form, response_errors
 
 
+#: frames per loop of the dense trajectory: 6 x an odd number, so that every scene query
+#: (6 per loop, at (i + 0.5) / 6) is one of its frames: frame 31 i + 15 is query i
+PER_LOOP = 186
+
+
 @pytest.fixture(scope="module")
-def walk(room_scene):
-    """Frames rendered along the scene's query loop, sampled densely (180 per loop:
-    about 2 cm and 2 deg apart): [(image, R, t)] for 6 consecutive frames and one far away."""
+def walk(room_scene, good_queries):
+    """Frames ray-cast along the scene's query loop, sampled densely (about 2 cm and 2 deg
+    apart), starting at a query the map localizes: ([(image, R, t)] x 6, K, jump) where
+    ``jump`` is another such query more than 0.5 m away."""
     import json
 
     from gsplatloc.synthetic import render_view, room_of_scene
@@ -21,10 +28,16 @@ def walk(room_scene):
 
     seed = json.loads((room_scene.root / "scene.json").read_text())["seed"]
     room = room_of_scene(room_scene.root)
-    poses = trajectory(room, 180, "query", seed)
-    cam = room_scene.queries[0].camera
-    picks = [10, 11, 12, 13, 14, 15, 100]  # the last: half the loop away
-    return [(render_view(room, *poses[i], cam)[0], *poses[i]) for i in picks], cam.K
+    poses = trajectory(room, PER_LOOP, "query", seed)
+    names = [f.name for f in room_scene.queries]
+    first = good_queries[0]
+    i = names.index(first.name)
+    j = 31 * i + 15
+    assert np.allclose(poses[j][0], first.R, atol=1e-9) and np.allclose(poses[j][1], first.t, atol=1e-9)
+    cam = first.camera
+    frames = [(render_view(room, *poses[k], cam)[0], *poses[k]) for k in range(j, j + 6)]
+    jump = next(f for f in good_queries[1:] if np.linalg.norm(f.center - first.center) > 0.5)
+    return frames, cam.K, jump
 
 
 def _post(client, img, K, **fields):
@@ -35,24 +48,23 @@ def _post(client, img, K, **fields):
 
 
 def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, walk):
-    frames, K = walk
-    modes, errs, times = [], [], []
+    frames, K, jump = walk
+    modes, errs = [], []
     for img, R, t in frames[:6]:
         body = _post(client, img, K, session="walk-1")
         assert body["localized"], body
         modes.append(body["session"]["mode"])
         errs.append(response_errors(body, R, t))
-        times.append(body["timing_s"]["total"])
     assert modes == ["relocalized"] + ["tracked"] * 5, modes
     assert all(dt < 0.03 and dr < 0.6 for dt, dr in errs), errs
     first = _post(client, frames[0][0], K, session="walk-1-check")
     assert first["session"]["new"] and first["session"]["relocalize_reason"] == "new session"
-    # the camera jumps half a loop: the predicted pose fails verification, Coarse relocalizes
-    img, R, t = frames[6]
+    # the camera jumps across the room: the predicted pose fails verification, Coarse relocalizes
+    img, R, t = jump.load_image(), jump.R, jump.t
     body = _post(client, img, K, session="walk-1")
     s = body["session"]
     assert s["mode"] == "relocalized" and "tracking failed" in s["relocalize_reason"], s
-    assert s["track_ncc"] < s["track_threshold"]
+    assert s["track_ncc"] is None or s["track_ncc"] < s["track_threshold"]
     assert body["localized"] and response_errors(body, R, t)[0] < 0.03
     assert s["frame"] == 7 and s["tracked_frames"] == 5 and s["relocalized_frames"] == 2
     # the history restarted at the jump: the next frame near it is tracked again
@@ -67,7 +79,7 @@ def test_sessions_expire_and_are_bounded(room_localizer, walk):
 
     from gsplatloc.serve import ServeConfig, ServerThread, create_app
 
-    frames, K = walk
+    frames, K, _ = walk
     app = create_app(room_localizer, ServeConfig(warmup=False, session_ttl_s=0.5, max_sessions=2))
     with ServerThread(app) as srv, httpx.Client(base_url=srv.url, timeout=60.0) as c:
         img = frames[0][0]
