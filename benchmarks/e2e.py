@@ -15,17 +15,15 @@ import dataclasses
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import torch
+from _common import work_and_scene
 
 from gsplatloc.evaluation.evaluate import evaluate, write_json
 from gsplatloc.localize import VARIANTS, Localizer
 from gsplatloc.mapping import build_map, cpu_or_gpu_defaults
-from gsplatloc.data import load_scene
-from gsplatloc.synthetic import make_scene
 
 
 def main(argv=None) -> int:
@@ -41,15 +39,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default=",".join(VARIANTS))
     args = ap.parse_args(argv)
 
-    work = args.work or Path(tempfile.mkdtemp(prefix="gsplatloc-e2e-"))
-    work.mkdir(parents=True, exist_ok=True)
-    if args.scene == "generated":
-        scene_dir = work / "scene"
-        if not (scene_dir / "sparse").exists():
-            make_scene(scene_dir, seed=args.seed, overwrite=True)
-    else:
-        scene_dir = Path(args.scene)
-    scene = load_scene(scene_dir)
+    work, scene = work_and_scene(args.scene, args.work, "gsplatloc-e2e-", args.seed)
     cfg = cpu_or_gpu_defaults(args.device)
     over = {"seed": args.seed}
     if args.iterations:

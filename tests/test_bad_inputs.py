@@ -22,6 +22,7 @@ from gsplatloc.errors import GsplatlocError, MapError, SceneError
 from gsplatloc.evaluation.metrics import pose_error
 from gsplatloc.geometry import rot90_camera
 from gsplatloc.mapping import GaussianMap
+from gsplatloc.mapping.gaussians import FORMAT_VERSION
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
@@ -291,7 +292,7 @@ def test_map_from_a_newer_format_is_refused(room_map, tmp_path):
     with pytest.raises(MapError) as e:
         GaussianMap.load(dst)
     msg = str(e.value)
-    assert "\n" not in msg and "99" in msg and "version 1" in msg
+    assert "\n" not in msg and "99" in msg and f"version {FORMAT_VERSION}" in msg
 
 
 @pytest.mark.parametrize("version", [None, 1])
@@ -305,7 +306,7 @@ def test_version_1_maps_load(room_map, tmp_path, version):
         meta["format_version"] = version
     (dst / "map.json").write_text(json.dumps(meta))
     gm = GaussianMap.load(dst)
-    assert len(gm) == len(room_map[0]) and gm.meta["format_version"] == 1
+    assert len(gm) == len(room_map[0]) and gm.meta["format_version"] == FORMAT_VERSION
 
 
 @pytest.mark.parametrize("value", ["1", 0, -3, 1.5, True])

@@ -100,6 +100,8 @@ def warp_at_work(query: np.ndarray, renders: Sequence[tuple[str, np.ndarray]], p
     ``query`` RGB uint8/float [H,W,3]; ``renders``: [(label, rgb [H,W,3] in [0,1])]."""
     plt = _plt()
     q = query.astype(np.float32) / (255.0 if query.dtype == np.uint8 else 1.0)
+    if not renders:  # nothing localized: the query alone, said so
+        renders = [("not localized: no pose to render", np.zeros_like(q))]
     n = len(renders)
     fig, axes = plt.subplots(2, n, figsize=(3.2 * n, 5.2), squeeze=False)
     for i, (label, r) in enumerate(renders):

@@ -14,7 +14,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Union
+from typing import Literal, Optional, Union
 
 import numpy as np
 import torch
@@ -99,6 +99,12 @@ class LocalizerConfig:
     # sharpest there): None = the map's training render side; measured on the generated
     # room (map trained at 320 px): 0.59 cm median at 320 px vs. 0.93 cm at 640 px
     warp_max_side: Optional[int] = None
+    # what Coarse matches against: the map's landmarks when it has them ("auto"), or the
+    # Gaussians' own features (the paper)
+    coarse_targets: Literal["auto", "landmarks", "gaussians"] = "auto"
+    # PnP inlier threshold (px at 640, scaled like pnp.max_reproj_error) when Coarse matches
+    # landmarks, which are precise enough for a tight one (None: pnp.max_reproj_error)
+    landmark_reproj_error: Optional[float] = 4.0
     # when Coarse fails on the upright query, try it turned by 90/180/270 degrees (XFeat is
     # not rotation invariant; a phone held in portrait); needs verification (verify_ncc)
     roll_search: bool = True
@@ -107,7 +113,8 @@ class LocalizerConfig:
     def __post_init__(self) -> None:
         check_config(self, integers=("top_k", "max_side", "coarse_hypotheses", "fine_iterations", "warp_max_side"),
                      positive=("top_k", "max_side", "verify_scale", "coarse_hypotheses", "fine_scale",
-                               "fine_reproj_error", "fine_max_move", "fine_max_rotation_deg", "warp_max_side"),
+                               "fine_reproj_error", "fine_max_move", "fine_max_rotation_deg", "warp_max_side",
+                               "landmark_reproj_error"),
                      nonnegative=("fine_iterations", "fine_stop_translation", "fine_stop_rotation_deg", "min_opacity",
                                   "geo_tolerance"),
                      unit=("ratio", "fine_min_alpha", "hypotheses_below_ratio", "verify_scale", "fine_scale"))
@@ -179,12 +186,29 @@ class Localizer:
         self.extractor = get_extractor(self.device)
         ext = gmap.meta.get("training", {}).get("extent")
         self.extent = float(ext) if ext else float((self.map.means - self.map.means.mean(0)).norm(dim=1).median())
-        op = self.map.opacities
-        keep = op >= self.config.min_opacity
+        self._set_coarse_targets()
+
+    def _set_coarse_targets(self) -> None:
+        """Descriptors [M,D] (unit) and world points [M,3] that Coarse matches against."""
+        lm, which = self.map.landmarks, self.config.coarse_targets
+        if which == "landmarks" and (lm is None or len(lm) == 0):
+            raise GsplatlocError("this map has no landmarks (rebuild it with gsplatloc build-map, or use "
+                                 "coarse_targets='gaussians')")
+        self._coarse_pnp = self.config.pnp
+        if which != "gaussians" and lm is not None and len(lm) > 0:
+            self.coarse_targets = "landmarks"
+            if self.config.landmark_reproj_error is not None:
+                self._coarse_pnp = dataclasses.replace(self.config.pnp,
+                                                       max_reproj_error=self.config.landmark_reproj_error)
+            self._match_feats = lm.desc.to(self.device).float()
+            self._match_xyz = lm.xyz.detach().cpu().double().numpy()
+            return
+        self.coarse_targets = "gaussians"
+        keep = self.map.opacities >= self.config.min_opacity
         keep &= self.map.features.norm(dim=1) > 1e-8
-        self._match_idx = keep.nonzero()[:, 0]
-        self._match_feats = normalize_features(self.map.features[self._match_idx])
-        self._match_xyz = self.map.means[self._match_idx].detach().cpu().double().numpy()
+        idx = keep.nonzero()[:, 0]
+        self._match_feats = normalize_features(self.map.features[idx])
+        self._match_xyz = self.map.means[idx].detach().cpu().double().numpy()
 
     # ------------------------------------------------------------------ helpers
     def _render(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int, features: bool):
@@ -238,7 +262,8 @@ class Localizer:
         diag["num_matches"] = len(m)
         p2 = kp.keypoints[m.query_idx].cpu().double().numpy()
         p3 = self._match_xyz[m.target_idx.cpu().numpy()]
-        res = solve_pnp(p2, p3, K, width, height, cfg.pnp)
+        pnp_cfg = self._coarse_pnp
+        res = solve_pnp(p2, p3, K, width, height, pnp_cfg)
         timer.add("pnp", t0)
         ncc = None
         verify = image is not None and cfg.verify_ncc is not None
@@ -249,7 +274,7 @@ class Localizer:
             while len(hyps) < cfg.coarse_hypotheses and res.inlier_ratio < cfg.hypotheses_below_ratio:
                 idx = np.nonzero(alive)[0]
                 t0 = time.perf_counter()
-                r2 = solve_pnp(p2[idx], p3[idx], K, width, height, cfg.pnp)
+                r2 = solve_pnp(p2[idx], p3[idx], K, width, height, pnp_cfg)
                 timer.add("pnp", t0)
                 if not r2.success or r2.num_inliers < 0.5 * hyps[0][1].num_inliers:
                     break

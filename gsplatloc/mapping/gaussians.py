@@ -19,12 +19,15 @@ import torch
 from ..errors import MapError
 from ..util import atomic_path, dumps_json
 from ..util.constants import SH_C0
+from .landmarks import LANDMARKS_FILE, Landmarks
 
 #: version of the map files written here; older versions load (see ``_MIGRATIONS``),
 #: newer ones are refused with a message naming both (docs/formats.md)
-FORMAT_VERSION = 1
-#: version -> function upgrading a map.json dict of that version to the next one
-_MIGRATIONS: dict = {}
+FORMAT_VERSION = 2
+#: version -> function upgrading a map.json dict of that version to the next one.
+#: 1 -> 2: version 2 added the optional landmarks file; a version-1 map has none and
+#: Coarse matches against the Gaussians, as it always did.
+_MIGRATIONS: dict = {1: lambda meta: meta}
 
 
 def check_format_version(meta: dict, where: Path) -> dict:
@@ -72,6 +75,7 @@ class GaussianMap:
     sh: torch.Tensor
     features: torch.Tensor
     meta: dict = field(default_factory=dict)
+    landmarks: Optional["Landmarks"] = None  # matchable points for Coarse (landmarks.py)
 
     # ------------------------------------------------------------------ basics
     def __post_init__(self) -> None:
@@ -128,10 +132,12 @@ class GaussianMap:
         }
 
     def to(self, device: Union[str, torch.device]) -> "GaussianMap":
-        return GaussianMap(**{k: v.to(device) for k, v in self.tensors().items()}, meta=dict(self.meta))
+        lm = self.landmarks.to(device) if self.landmarks is not None else None
+        return GaussianMap(**{k: v.to(device) for k, v in self.tensors().items()}, meta=dict(self.meta), landmarks=lm)
 
     def detach(self) -> "GaussianMap":
-        return GaussianMap(**{k: v.detach().clone() for k, v in self.tensors().items()}, meta=dict(self.meta))
+        return GaussianMap(**{k: v.detach().clone() for k, v in self.tensors().items()}, meta=dict(self.meta),
+                           landmarks=self.landmarks)
 
     def render(self, viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int,
                features: bool = False, **kwargs):
@@ -189,6 +195,13 @@ class GaussianMap:
         """Write ``path/map.ply`` and ``path/map.json`` (temporary files, then rename)."""
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
+        if self.landmarks is not None:
+            self.landmarks.save(path)
+            self.meta["landmarks"] = {**self.meta.get("landmarks", {}), **self.landmarks.meta,
+                                      "file": LANDMARKS_FILE, "count": len(self.landmarks)}
+        elif (path / LANDMARKS_FILE).exists():  # an older build's landmarks must not outlive it
+            (path / LANDMARKS_FILE).unlink()
+            self.meta.pop("landmarks", None)
         # both files are renamed only after both were written (json first, then ply)
         with atomic_path(path / "map.ply") as tmp_ply, atomic_path(path / "map.json") as tmp_js:
             _write_ply(self, tmp_ply)
@@ -239,6 +252,11 @@ class GaussianMap:
                 "(not a gsplatloc map, or built with another descriptor)"
             )
         gm.meta = meta
+        if path.is_dir():
+            gm.landmarks = Landmarks.load(path)
+            n_lm = meta.get("landmarks", {}).get("count")
+            if gm.landmarks is not None and n_lm is not None and int(n_lm) != len(gm.landmarks):
+                raise MapError(f"{path / LANDMARKS_FILE}: holds {len(gm.landmarks)} landmarks but map.json says {n_lm}")
         return gm.to(device)
 
 

@@ -78,6 +78,9 @@ class TrainConfig:
     device: str = "auto"
     checkpoint_every: int = 500
     evaluate: bool = True
+    # landmarks for Coarse (mapping/landmarks.py): XFeat keypoints of the mapping images
+    # lifted with the map's depth, verified and fused over views
+    landmarks: bool = True
 
     def __post_init__(self) -> None:
         check_config(self, integers=("iterations", "max_side", "feature_max_side", "sh_degree", "sh_increase_every",
@@ -433,6 +436,12 @@ def build_map(scene: Scene, config: Optional[TrainConfig] = None, out: Optional[
     gm = trainer.gaussian_map()
     gm.meta.update({"scene": scene.name, "units": scene.units, "training": training,
                     "feature_resolution": cfg.feature_max_side})
+    if cfg.landmarks:
+        from .landmarks import build_landmarks
+
+        gm.landmarks = build_landmarks(gm, scene.mapping, get_extractor(cfg.device), cfg.feature_max_side,
+                                       progress=progress)
+        training["time_s"]["landmarks"] = gm.landmarks.meta["time_s"]
     if out is not None:
         gm.save(out)
         if ckpt is not None and ckpt.exists():

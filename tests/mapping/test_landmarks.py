@@ -58,7 +58,7 @@ def test_merging_removes_duplicates(room_map, room_scene):
     ext = get_extractor("cpu")
     frames = room_scene.mapping[:8]
     merged = build_landmarks(gm, frames, ext, 256, LandmarkConfig(), progress=False)
-    unmerged = build_landmarks(gm, frames, ext, 256, LandmarkConfig(merge_similarity=1.01), progress=False)
+    unmerged = build_landmarks(gm, frames, ext, 256, LandmarkConfig(merge_px=1e-6), progress=False)
     assert len(unmerged) > len(merged) > 0
 
 
