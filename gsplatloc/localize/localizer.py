@@ -264,6 +264,11 @@ class Localizer:
         p3 = self._match_xyz[m.target_idx.cpu().numpy()]
         pnp_cfg = self._coarse_pnp
         res = solve_pnp(p2, p3, K, width, height, pnp_cfg)
+        if not res.success and pnp_cfg is not cfg.pnp:
+            # a weak map's landmarks may be too imprecise for the tight threshold: the loose one
+            pnp_cfg = cfg.pnp
+            res = solve_pnp(p2, p3, K, width, height, pnp_cfg)
+            diag["coarse_loose_threshold"] = True
         timer.add("pnp", t0)
         ncc = None
         verify = image is not None and cfg.verify_ncc is not None
