@@ -71,7 +71,8 @@ def main(argv=None) -> int:
                                             for x in sel]),
                  "server_s": _med([x[0]["timing_s"]["server"] for x in sel]),
                  "round_trip_s": _med([x[1] for x in sel]),
-                 "median_error_cm": round(100 * statistics.median([x[2] for x in sel]), 3) if sel else None}
+                 "median_error_cm": round(100 * statistics.median([x[2] for x in sel]), 3) if sel else None,
+                 "max_error_cm": round(100 * max(x[2] for x in sel), 3) if sel else None}
         if label == "session":
             block["modes"] = [x[0]["session"]["mode"] for x in rows]
             label = "tracked"

@@ -7,10 +7,13 @@ A request with a ``session`` id is one frame of that session's camera:
   one pose: that pose), the **prior**;
 * **Base** refines the prior (no keypoints, no Coarse: the warp only), and the photometric
   check (:meth:`Localizer.verify`, NCC of the query and a render at the refined pose)
-  decides: NCC >= the threshold -> ``mode = "tracked"``;
+  decides: NCC >= the threshold (the larger of the localizer's ``verify_ncc`` and the
+  session's reference NCC - ``TRACK_NCC_DROP``) -> ``mode = "tracked"``;
 * below it the track is lost and the frame is **relocalized** from scratch (Coarse + the
-  request's variant); the velocity history restarts from that pose. A frame that is not
-  localized either way clears the session's poses (the next frame relocalizes).
+  request's variant); the velocity history restarts from that pose, unless the new pose
+  is within one frame's plausible motion of the last one (``MAX_STEP_*``: the refinement
+  failed but the camera did not jump). A frame that is not localized either way clears
+  the session's poses (the next frame relocalizes).
 
 An explicit prior in the request (qvec/tvec) replaces the prediction (``mode = "prior"``,
 refined by the request's variant as :meth:`Localizer.localize` does, not verified).
@@ -29,6 +32,13 @@ import numpy as np
 
 #: threshold of the tracking check when neither ServeConfig.track_ncc nor the localizer's verify_ncc is set
 DEFAULT_TRACK_NCC = 0.5
+#: a relocalized pose at most this far (x the map's extent) and this many degrees from the
+#: last pose keeps the velocity history (the track was lost, the camera did not jump)
+MAX_STEP_EXTENT, MAX_STEP_DEG = 0.1, 10.0
+#: a tracked pose must also score at least the session's reference NCC (the best since
+#: its last relocalization) minus this: measured on the generated room at 640 px, right
+#: poses score 0.92-0.95 and poses drifting 0.3-1.3 m off still 0.52-0.64, above 0.5
+TRACK_NCC_DROP = 0.15
 
 
 @dataclass
@@ -40,6 +50,7 @@ class Session:
     tracked: int = 0
     relocalized: int = 0
     poses: list = field(default_factory=list)  # the last two localized (R, t), oldest first
+    ref_ncc: Optional[float] = None  # best verification NCC since the last relocalization
 
     def predict(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """Constant-velocity prediction of the next pose, or None without a pose."""
@@ -160,14 +171,17 @@ def localize_frame(localizer, image: np.ndarray, K: np.ndarray, variant: str, pr
         t0 = time.perf_counter()
         res = localizer.localize(image, K, variant="base", prior=pred, name=name)
         thr = track_threshold(localizer, track_ncc)
+        if session.ref_ncc is not None:
+            thr = max(thr, session.ref_ncc - TRACK_NCC_DROP)
         ncc = None
         if res.localized:
             timer = _StageTimer()
             ncc = float(localizer.verify(image, res.R, res.t, K, timer))
             extra["verify"] = timer.t.get("render", 0.0)
-        track_info = {"track_ncc": None if ncc is None else round(ncc, 4), "track_threshold": thr}
+        track_info = {"track_ncc": None if ncc is None else round(ncc, 4), "track_threshold": round(thr, 4)}
         if res.localized and ncc >= thr:
             session.tracked += 1
+            session.ref_ncc = max(session.ref_ncc or ncc, ncc)
             _update(session, res, restart=False)
             return res, extra, session.state("tracked", new_session, **track_info)
         extra = {"tracking": time.perf_counter() - t0}  # the failed attempt, before relocalizing
@@ -175,8 +189,23 @@ def localize_frame(localizer, image: np.ndarray, K: np.ndarray, variant: str, pr
                              else f"tracking failed ({res.reason})")
     res = localizer.localize(image, K, variant=variant, name=name)
     session.relocalized += 1
-    _update(session, res, restart=True)
+    # the velocity survives a lost track when the new pose is one frame's motion from the
+    # last one (the refinement failed, the camera did not jump); otherwise it restarts
+    keep = bool(session.poses) and res.localized and _plausible_step(session.poses[-1], (res.R, res.t),
+                                                                       getattr(localizer, "extent", None))
+    _update(session, res, restart=not keep)
+    session.ref_ncc = res.diagnostics.get("verify_ncc") if res.localized else None  # Coarse's check
     return res, extra, session.state("relocalized", new_session, relocalize_reason=relocalize_reason, **track_info)
+
+
+def _plausible_step(a, b, extent) -> bool:
+    """Pose b is within one frame's plausible motion of pose a (MAX_STEP_*)."""
+    from ..geometry import camera_center, rotation_angle_deg
+
+    if not extent:
+        return False
+    dt = float(np.linalg.norm(camera_center(*a) - camera_center(*b)))
+    return dt <= MAX_STEP_EXTENT * float(extent) and rotation_angle_deg(a[0], b[0]) <= MAX_STEP_DEG
 
 
 def _update(session: Session, res, restart: bool) -> None:

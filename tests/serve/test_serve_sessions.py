@@ -74,13 +74,13 @@ def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, wal
     assert 'gsplatloc_session_frames_total{mode="tracked"}' in text
 
 
-def test_sessions_expire_and_are_bounded(room_localizer, walk):
+def test_sessions_expire(room_localizer, walk):
     import httpx
 
     from gsplatloc.serve import ServeConfig, ServerThread, create_app
 
     frames, K, _ = walk
-    app = create_app(room_localizer, ServeConfig(warmup=False, session_ttl_s=0.5, max_sessions=2))
+    app = create_app(room_localizer, ServeConfig(warmup=False, session_ttl_s=0.5))
     with ServerThread(app) as srv, httpx.Client(base_url=srv.url, timeout=60.0) as c:
         img = frames[0][0]
         assert _post(c, img, K, session="a", variant="coarse")["session"]["new"]
@@ -90,7 +90,22 @@ def test_sessions_expire_and_are_bounded(room_localizer, walk):
         b = _post(c, frames[2][0], K, session="a", variant="coarse")
         assert b["session"]["new"] and b["session"]["mode"] == "relocalized" and b["session"]["frame"] == 1
         assert app.state.sessions.expired == 1
-        for sid in ("b", "c"):
-            _post(c, img, K, session=sid, variant="coarse")
-        assert len(app.state.sessions) == 2 and app.state.sessions.evicted == 1  # "a" was the oldest
-        assert "gsplatloc_sessions_active 2.0" in c.get("/metrics").text
+        assert "gsplatloc_sessions_active " in c.get("/metrics").text
+
+
+def test_session_store_bound_and_ttl():
+    from gsplatloc.serve.tracking import SessionStore
+
+    now = [0.0]
+    store = SessionStore(ttl_s=10.0, max_sessions=2, clock=lambda: now[0])
+    a, new = store.get("a")
+    assert new and store.get("a") == (a, False)
+    now[0] = 1.0
+    store.get("b")
+    now[0] = 2.0
+    store.get("a")  # "a" is now the most recently seen
+    store.get("c")  # beyond the bound: "b", the least recently seen, goes
+    assert len(store) == 2 and store.evicted == 1 and store.get("a")[1] is False
+    now[0] = 12.5  # "a" (seen at 2.0) and "c" (2.0) are past the TTL
+    assert len(store) == 0 and store.expired == 2
+    assert store.get("c")[1] is True
