@@ -25,9 +25,9 @@ def room_report(room_localizer, room_scene):
 
 def test_coarse_recovers_known_poses(room_report):
     b = room_report["variants"]["coarse"]
-    # two queries are marginal for Coarse on this short-trained map (20-28 PnP inliers of the
-    # 20 needed): measured 6, 6, 5 and 4 of 6 localized as the map and the package changed
-    assert b["num_queries"] == 6 and b["num_localized"] >= 4, b["num_localized"]
+    # against the map's landmarks (4 px PnP, the loose threshold as a fallback) all 6 are
+    # localized (measured); matching the Gaussians' features two were marginal (4-6 of 6)
+    assert b["num_queries"] == 6 and b["num_localized"] >= 5, b["num_localized"]
     # within a few percent of the 5 m room (measured 8.44 / 1.86 and 5.40 / 1.15)
     assert b["median_translation_cm"] < 12.0, b["median_translation_cm"]
     assert b["median_rotation_deg"] < 3.0, b["median_rotation_deg"]
