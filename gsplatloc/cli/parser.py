@@ -39,10 +39,22 @@ def _add_scene_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``gsplatloc`` parser: one ``_add_<command>`` function per sub-command."""
     parser = argparse.ArgumentParser(prog="gsplatloc", description="Visual localization with 3D Gaussian Splatting.")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command")
+    _add_build_map(sub)
+    _add_localize(sub)
+    _add_evaluate(sub)
+    _add_demo(sub)
+    _add_make_scene(sub)
+    _add_sfm(sub)
+    _add_view(sub)
+    _add_serve(sub)
+    return parser
 
+
+def _add_build_map(sub) -> None:
     p = sub.add_parser("build-map", help="train a Feature-3DGS map of a scene (or a folder of photos)")
     p.add_argument("scene", type=Path, help="scene folder (any supported layout) or a folder of plain photos")
     p.add_argument("--out", type=Path, required=True, help="map folder to write (map.ply, map.json)")
@@ -60,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-resume", action="store_true", help="ignore a checkpoint left by an interrupted run")
     _add_scene_options(p)
 
+
+def _add_localize(sub) -> None:
     p = sub.add_parser("localize", help="estimate 6-DoF poses of query images against a map")
     p.add_argument("map", type=Path)
     p.add_argument("inputs", type=Path, nargs="+", help="a scene folder (its query frames) or image files")
@@ -71,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto")
     _add_scene_options(p)
 
+
+def _add_evaluate(sub) -> None:
     p = sub.add_parser("evaluate", help="localize a scene's query frames and compare with ground truth")
     p.add_argument("map", type=Path)
     p.add_argument("scene", type=Path)
@@ -79,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto")
     _add_scene_options(p)
 
+
+def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="generate the embedded room, build its map, localize, report and plot")
     p.add_argument("--out", type=Path, default=Path("demo_out"))
     p.add_argument("--scene", type=Path, default=None, help="run on this scene instead of the generated room")
@@ -87,11 +105,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto")
     p.add_argument("--seed", type=int, default=0)
 
+
+def _add_make_scene(sub) -> None:
     p = sub.add_parser("make-scene", help="write the generated photo-textured room as a canonical scene")
     p.add_argument("out", type=Path)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true")
 
+
+def _add_sfm(sub) -> None:
     p = sub.add_parser("sfm", help="structure from motion: a canonical scene from plain photos or a video")
     p.add_argument("input", type=Path, help="folder of images, or a video file")
     p.add_argument("--out", type=Path, required=True)
@@ -100,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--matcher", choices=("auto", "exhaustive", "sequential"), default="auto")
     p.add_argument("--max-side", type=_positive_int, default=None)
 
+
+def _add_view(sub) -> None:
     p = sub.add_parser("view", help="interactive 3D viewer of a map, its cameras and estimates (docs/viewer.md)")
     p.add_argument("map", type=Path)
     p.add_argument("--scene", type=Path, default=None, help="scene: mapping cameras, query ground truth and images")
@@ -114,6 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="device for the query panel's renders")
     _add_scene_options(p)
 
+
+def _add_serve(sub) -> None:
     p = sub.add_parser("serve", help="localization as an HTTP service (docs/service.md)")
     p.add_argument("map", type=Path)
     p.add_argument("--host", default="127.0.0.1")
@@ -124,7 +150,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-image-mb", type=float, default=20.0, help="larger uploads are refused (413)")
     p.add_argument("--timeout", type=float, default=30.0, help="per-request time limit in seconds (504)")
     p.add_argument("--session-ttl", type=float, default=60.0, help="seconds a tracking session lives unseen")
-    return parser
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
