@@ -176,7 +176,9 @@ def _backward_impl(means2d: Tensor, conics: Tensor, opacities: Tensor, base_vals
                    feat_vals: Tensor, st: _Setup, saved: list | None, g_base: Tensor,
                    g_feat: Tensor | None):
     """g_base: [Hp,Wp,5] gradient of the padded base image; g_feat: [Hp,Wp,D] (mode
-    "full") or [P,D] (mode "subset") or None."""
+    "full") or [P,D] (mode "subset") or None.
+
+    Long by design: one reverse pass whose steps share per-chunk tensors; split, each step would take a dozen arguments."""
     plan = st.plan
     dtype, device = base_vals.dtype, base_vals.device
     m = base_vals.shape[0]

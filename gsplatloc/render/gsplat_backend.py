@@ -139,6 +139,7 @@ def rasterize_gsplat(means: Tensor, quats: Tensor, scales: Tensor, opacities: Te
 
 def _render(means, quats, scales, opacities, colors, viewmat, K, width, height, features, background, sh_degree,
             feature_pixels, near_plane, far_plane, eps2d):
+    """Long by design: the argument packing for one gsplat call, in gsplat's order."""
     from gsplat import (fully_fused_projection, isect_offset_encode, isect_tiles, rasterize_to_pixels,
                         spherical_harmonics)
 

@@ -88,6 +88,8 @@ def project_gaussians(
 
     Returns:
         A :class:`Projection`.
+
+    Long by design: half of it is this docstring; the body is one linear EWA pipeline.
     """
     R = viewmat[:3, :3]
     t = viewmat[:3, 3]

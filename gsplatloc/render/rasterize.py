@@ -200,6 +200,7 @@ def rasterize(
     Returns:
         :class:`RenderOutput` (rgb [H,W,3], features [H,W,D] | [P,D] | None,
         depth [H,W], alpha [H,W], radii [N], visible [N], means2d [N,2], depths [N]).
+    Long by design: most of it is this docstring, the contract of the function.
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")

@@ -186,7 +186,9 @@ def create_app(localizer_or_map: Union[object, str, Path], config: Optional[Serv
     """The ASGI app over one localizer. ``localizer_or_map``: a :class:`Localizer`, a
     :class:`GaussianMap` or a map folder (loaded now, with XFeat). The worker thread starts
     with the app (lifespan) and stops with it; run it with uvicorn (:func:`run_server`,
-    :class:`ServerThread`)."""
+    :class:`ServerThread`).
+
+    Long by design: the routes are closures over one app's state (worker, queue, sessions, metrics), declared together so the contract reads in one place."""
     config = config or ServeConfig()
     loc, path = _load(localizer_or_map, config)
     info = map_info(loc, path, config)
@@ -299,6 +301,7 @@ def create_app(localizer_or_map: Union[object, str, Path], config: Optional[Serv
         tvec: Annotated[Optional[str], Form(description="prior translation x,y,z (world-to-camera)")] = None,
         session: Annotated[Optional[str], Form(description="session id: track a moving camera")] = None,
     ):
+        """Long by design: the request's checks in contract order, each a one-line 4xx."""
         t0 = time.perf_counter()
         rid = _request_id_from_scope(request.scope)
         sid = None

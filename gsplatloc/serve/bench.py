@@ -18,6 +18,7 @@ import time
 
 
 def main(argv=None) -> int:
+    """Long by design: a benchmark script's argument handling and one measurement loop."""
     import numpy as np
 
     from ..client import Client
