@@ -34,13 +34,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 from _common import work_and_scene
 
 from gsplatloc.evaluation.metrics import pose_error
+from gsplatloc.features import image_to_tensor
 from gsplatloc.geometry import rotation_from_axis_angle
 from gsplatloc.localize import Localizer, LocalizerConfig
-from gsplatloc.localize.matching import match_descriptors
 from gsplatloc.localize.pnp import solve_pnp
 from gsplatloc.mapping import GaussianMap, build_map, cpu_or_gpu_defaults
 from gsplatloc.util import write_json
@@ -57,14 +56,10 @@ def coarse_precision(loc: Localizer, img: np.ndarray, frame) -> dict:
     point reprojects at the true pose within 1 / 3 px (at 640 px) of its keypoint."""
     image, K, _ = loc._prepare(img, frame.camera.K, loc.config.max_side)
     H, W = image.shape[:2]
-    kp = loc.extractor.keypoints(torch.from_numpy(image).permute(2, 0, 1).float().div(255).to(loc.device),
-                                 loc.config.top_k)
-    cfg = loc.config
-    m = match_descriptors(kp.descriptors, loc._match_feats, cfg.min_similarity, cfg.ratio, cfg.mutual)
-    p2 = kp.keypoints[m.query_idx].cpu().double().numpy()
-    p3 = loc._match_xyz[m.target_idx.cpu().numpy()]
+    kp = loc.extractor.keypoints(image_to_tensor(image, loc.device), loc.config.top_k)
+    p2, p3 = loc.correspondences(kp)
     res = solve_pnp(p2, p3, K, W, H, loc._coarse_pnp)
-    out = {"matches": len(m), "inliers": int(res.num_inliers)}
+    out = {"matches": len(p2), "inliers": int(res.num_inliers)}
     if res.success:
         out["error_cm"], out["error_deg"] = (v for v in pose_error(res.R, res.t, frame.R, frame.t))
         out["error_cm"] *= 100

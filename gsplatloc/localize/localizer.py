@@ -246,6 +246,13 @@ class Localizer:
         return LocalizationResult(name, False, None, None, n_inl, timer.t, diag, reason)
 
     # ------------------------------------------------------------------ stages
+    def correspondences(self, kp) -> tuple[np.ndarray, np.ndarray]:
+        """Coarse's 2D-3D matches: query keypoints [M,2] (pixels) and the world points
+        [M,3] of the landmarks or Gaussians their descriptors match."""
+        cfg = self.config
+        m = match_descriptors(kp.descriptors, self._match_feats, cfg.min_similarity, cfg.ratio, cfg.mutual)
+        return kp.keypoints[m.query_idx].cpu().double().numpy(), self._match_xyz[m.target_idx.cpu().numpy()]
+
     def coarse(self, kp, K: np.ndarray, width: int, height: int, timer: _Timer, diag: dict,
                image: Optional[np.ndarray] = None) -> tuple[PnPResult, Optional[float]]:
         """Match keypoints to Gaussians, PnP-RANSAC; returns (result, verification NCC).
@@ -257,11 +264,9 @@ class Localizer:
         """
         t0 = time.perf_counter()
         cfg = self.config
-        m = match_descriptors(kp.descriptors, self._match_feats, cfg.min_similarity, cfg.ratio, cfg.mutual)
+        p2, p3 = self.correspondences(kp)
         t0 = timer.add("matching", t0)
-        diag["num_matches"] = len(m)
-        p2 = kp.keypoints[m.query_idx].cpu().double().numpy()
-        p3 = self._match_xyz[m.target_idx.cpu().numpy()]
+        diag["num_matches"] = len(p2)
         pnp_cfg = self._coarse_pnp
         res = solve_pnp(p2, p3, K, width, height, pnp_cfg)
         if not res.success and pnp_cfg is not cfg.pnp:
