@@ -22,6 +22,7 @@ import torch.nn.functional as F
 
 from ..errors import GsplatlocError
 from ..features import get_extractor, image_to_tensor
+from ..features.xfeat import Keypoints
 from ..geometry import camera_center, resize_intrinsics, rot90_camera, rotation_angle_deg, rotmat_to_quat
 from ..mapping.gaussians import GaussianMap
 from ..util import resolve_device
@@ -90,6 +91,20 @@ class LocalizerConfig:
     # map renders held-out views at 32 dB, 0.21 -> 0.62: a good map's photometry beats
     # keypoint matches, and the term pulls the pose off them)
     fine_geometric: bool = False
+    # what Fine matches the query against at its current pose: the map's landmarks
+    # projected there (guided: each keypoint only against landmarks within
+    # fine_radius_px of it, not hidden behind the rendered surface), or the rendered
+    # feature map (the paper); "auto" = landmarks when the map has them
+    fine_matching: Literal["auto", "landmarks", "features"] = "auto"
+    fine_top_k: int = 4096  # query keypoints for guided matching (Coarse uses the first top_k)
+    fine_radius_px: tuple = (12.0, 6.0, 4.0)  # search radius per iteration (px at 640; the last repeats)
+    fine_landmark_similarity: float = 0.6
+    fine_landmark_ratio: Optional[float] = 0.95
+    fine_landmark_reproj_error: float = 3.0  # PnP threshold (px at 640) on guided landmark matches
+    # which landmarks Fine matches: only those triangulated from several views, or all
+    # (also those placed by the rendered depth)
+    fine_landmark_set: Literal["triangulated", "all"] = "triangulated"
+    fine_warp: bool = True  # Fine ends with the photometric warp (Base's refinement)
     # ... the joint optimum kept only if it raises the photometric loss by at most this
     # fraction (measured: 0.90-1.15 on tum_fr3_cabinet, > 2.0 on a 400-iteration map whose
     # rendered features pull Fine off)
@@ -111,13 +126,21 @@ class LocalizerConfig:
     backend: str = "auto"  # render backend, see gsplatloc.render.resolve_backend
 
     def __post_init__(self) -> None:
-        check_config(self, integers=("top_k", "max_side", "coarse_hypotheses", "fine_iterations", "warp_max_side"),
+        check_config(self, integers=("top_k", "max_side", "coarse_hypotheses", "fine_iterations", "warp_max_side",
+                                     "fine_top_k"),
                      positive=("top_k", "max_side", "verify_scale", "coarse_hypotheses", "fine_scale",
                                "fine_reproj_error", "fine_max_move", "fine_max_rotation_deg", "warp_max_side",
-                               "landmark_reproj_error"),
+                               "landmark_reproj_error", "fine_top_k", "fine_landmark_reproj_error"),
                      nonnegative=("fine_iterations", "fine_stop_translation", "fine_stop_rotation_deg", "min_opacity",
                                   "geo_tolerance"),
-                     unit=("ratio", "fine_min_alpha", "hypotheses_below_ratio", "verify_scale", "fine_scale"))
+                     unit=("ratio", "fine_min_alpha", "hypotheses_below_ratio", "verify_scale", "fine_scale",
+                           "fine_landmark_ratio"))
+        radii = tuple(self.fine_radius_px)
+        if not radii or any(isinstance(r, bool) or not isinstance(r, (int, float)) or not r > 0 for r in radii):
+            raise ConfigError(f"LocalizerConfig.fine_radius_px = {self.fine_radius_px!r}: expected positive radii")
+        if not -1.0 <= self.fine_landmark_similarity <= 1.0:
+            raise ConfigError(f"LocalizerConfig.fine_landmark_similarity = {self.fine_landmark_similarity}: "
+                              "must be in [-1, 1]")
         if not -1.0 <= self.min_similarity <= 1.0:
             raise ConfigError(f"LocalizerConfig.min_similarity = {self.min_similarity}: must be in [-1, 1]")
         if self.verify_ncc is not None and not -1.0 <= self.verify_ncc <= 1.0:
@@ -320,8 +343,101 @@ class Localizer:
         b = r[valid] - r[valid].mean()
         return float((a * b).sum() / ((a * a).sum() * (b * b).sum()).clamp_min(1e-12).sqrt())
 
+    @property
+    def fine_matching(self) -> str:
+        """What Fine matches against with this map: "landmarks" or "features"."""
+        m = self.config.fine_matching
+        if m == "auto":
+            lm = self.map.landmarks
+            return "landmarks" if lm is not None and len(lm) > 0 else "features"
+        return m
+
     def fine(self, kp, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
              timer: _Timer, diag: dict, image: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, int]:
+        """Fine: iterate render -> match -> PnP from (R, t); returns (R, t, inliers).
+
+        ``kp`` are the query's Fine keypoints (``fine_top_k``). Matching is against the
+        landmarks projected at the current pose (:meth:`fine_landmarks`) or against the
+        rendered feature map (:meth:`fine_features`, the paper), see ``fine_matching``."""
+        diag["fine_matching"] = self.fine_matching
+        if self.fine_matching == "landmarks":
+            if self.map.landmarks is None or len(self.map.landmarks) == 0:
+                raise GsplatlocError("this map has no landmarks (rebuild it with gsplatloc build-map, or use "
+                                     "fine_matching='features')")
+            return self.fine_landmarks(kp, R, t, K, width, height, timer, diag, image)
+        return self.fine_features(kp, R, t, K, width, height, timer, diag, image)
+
+    def fine_landmarks(self, kp, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
+                       timer: _Timer, diag: dict, image: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, int]:
+        """Render-and-match against the landmarks: at the current pose render depth,
+        project the landmarks not hidden behind it, match every keypoint against those
+        within ``fine_radius_px`` (:func:`guided.guided_matches`), PnP-RANSAC with a tight
+        threshold; repeat with the next radius until the pose stops moving.
+
+        A step is accepted inside the trust region; with ``image``, the final pose must
+        not score lower than the start in the photometric verification."""
+        from .guided import guided_matches, project_points
+
+        cfg = self.config
+        lm = self.map.landmarks
+        if not hasattr(self, "_lm_xyz"):
+            keep = lm.precise().cpu() if cfg.fine_landmark_set == "triangulated" else torch.ones(len(lm), dtype=torch.bool)
+            if int(keep.sum()) < cfg.pnp.min_inliers:  # too few triangulated: all of them
+                keep = torch.ones(len(lm), dtype=torch.bool)
+            self._lm_xyz = lm.xyz.detach().cpu()[keep].double().numpy()
+            self._lm_desc = lm.desc.detach().cpu()[keep].float()
+        scale = max(width, height) / REFERENCE_SIDE_PX
+        w4, h4 = max(MIN_RENDER_SIDE, round(width * cfg.verify_scale)), max(MIN_RENDER_SIDE, round(height * cfg.verify_scale))
+        K4 = resize_intrinsics(K, width, height, w4, h4)
+        pnp_cfg = dataclasses.replace(cfg.pnp, max_reproj_error=cfg.fine_landmark_reproj_error)
+        kp_uv = kp.keypoints.detach().cpu().double().numpy()
+        kp_desc = kp.descriptors.detach().cpu().float()
+        R0, t0_, n_inl = R, t, diag.get("num_inliers", 0)
+        its, geo, steps = 0, None, []
+        for i in range(cfg.fine_iterations):
+            t0 = time.perf_counter()
+            out = self._render(R, t, K4, w4, h4, features=False)
+            depth = torch.where(out.alpha > 0.5, out.depth, torch.zeros_like(out.depth)).cpu().numpy()
+            t0 = timer.add("render", t0)
+            vis, uv = project_points(self._lm_xyz, R, t, K, width, height, depth, K4)
+            radius = cfg.fine_radius_px[min(i, len(cfg.fine_radius_px) - 1)] * scale
+            qi, li, _ = guided_matches(kp_uv, kp_desc, uv, self._lm_desc[torch.from_numpy(vis)], radius,
+                                       min_similarity=cfg.fine_landmark_similarity, ratio=cfg.fine_landmark_ratio)
+            p2, p3 = kp_uv[qi], self._lm_xyz[vis[li]]
+            t0 = timer.add("matching", t0)
+            res = solve_pnp(p2, p3, K, width, height, pnp_cfg)
+            timer.add("pnp", t0)
+            its += 1
+            steps.append((len(vis), len(p2), res.num_inliers))
+            if not res.success:
+                diag["fine_rejected"] = res.reason
+                break
+            dt = np.linalg.norm(camera_center(res.R, res.t) - camera_center(R, t))
+            dr = rotation_angle_deg(res.R, R)
+            if dt > cfg.fine_max_move * self.extent or dr > cfg.fine_max_rotation_deg:
+                diag["fine_rejected"] = f"moved {dt:.3g} units / {dr:.2f} deg"
+                break
+            R, t, n_inl = res.R, res.t, res.num_inliers
+            geo = (p3[res.inliers], p2[res.inliers])
+            if i + 1 >= len(cfg.fine_radius_px) and dt < cfg.fine_stop_translation * self.extent \
+                    and dr < cfg.fine_stop_rotation_deg:
+                break
+        if image is not None and cfg.verify_ncc is not None and geo is not None:
+            ncc0 = diag.get("verify_ncc")
+            if ncc0 is None:
+                ncc0 = self.verify(image, R0, t0_, K, timer)
+            ncc = self.verify(image, R, t, K, timer)
+            if ncc < ncc0 - NCC_DROP_TOLERANCE:
+                diag["fine_rejected"] = f"verification dropped {ncc0:.3f} -> {ncc:.3f}"
+                R, t, n_inl, geo = R0, t0_, diag.get("num_inliers", 0), None
+        diag["fine_iterations"] = its
+        diag["fine_steps"] = steps  # (landmarks visible, guided matches, PnP inliers) per iteration
+        diag["fine_inliers"] = n_inl
+        diag["fine_matches"] = geo
+        return R, t, n_inl
+
+    def fine_features(self, kp, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
+                      timer: _Timer, diag: dict, image: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, int]:
         """Feature-based refinement: render features + depth, match, back-project, PnP.
 
         A PnP result is accepted only inside a trust region around the current pose and,
@@ -451,7 +567,7 @@ class Localizer:
         t_start = time.perf_counter()
         diag: dict = {}
         image, K, _ = self._prepare(image, K, self.config.max_side)
-        q = _Query(image, K, image_to_tensor(image, self.device))
+        q = _Query(image, K, image_to_tensor(image, self.device), fine="fine" in variants)
         if prior is None or "fine" in variants:
             self._keypoints(q, timer, diag)
         if prior is None:
@@ -474,8 +590,16 @@ class Localizer:
                 for v in variants}
 
     def _keypoints(self, q: "_Query", timer: _Timer, diag: dict) -> None:
+        """The query's keypoints: ``top_k`` for Coarse (``q.kp``) and, with ``q.fine``, the
+        ``fine_top_k`` strongest for Fine (``q.kp_fine``; XFeat ranks by score, so
+        Coarse's are its first ``top_k``): one extraction."""
         t0 = time.perf_counter()
-        q.kp = self.extractor.keypoints(q.tensor, self.config.top_k)
+        cfg = self.config
+        n = max(cfg.top_k, cfg.fine_top_k) if q.fine and self.fine_matching == "landmarks" else cfg.top_k
+        kp = self.extractor.keypoints(q.tensor, n)
+        q.kp_fine = kp
+        q.kp = kp if len(kp) <= cfg.top_k else Keypoints(kp.keypoints[:cfg.top_k], kp.scores[:cfg.top_k],
+                                                          kp.descriptors[:cfg.top_k])
         timer.add("features", t0)
         diag["num_keypoints"] = len(q.kp)
 
@@ -503,7 +627,7 @@ class Localizer:
         for k in ROLL_QUARTER_TURNS:
             img = np.ascontiguousarray(np.rot90(q.image, k))
             Kr, Rr, _, _ = rot90_camera(q.K, q.image.shape[1], q.image.shape[0], k)
-            qr = _Query(img, Kr, image_to_tensor(img, self.device), roll=k, Rr=Rr)
+            qr = _Query(img, Kr, image_to_tensor(img, self.device), roll=k, Rr=Rr, fine=q.fine)
             d: dict = {}
             self._keypoints(qr, timer, d)
             found = self._coarse_stage(qr, timer, d)
@@ -525,9 +649,9 @@ class Localizer:
         t_v = time.perf_counter()
         H, W = q.image.shape[:2]
         if v == "fine" and q.kp is not None and len(q.kp) >= self.config.pnp.min_inliers:
-            R, t, n = self.fine(q.kp, R, t, q.K, W, H, tv, d, image=q.image)
+            R, t, n = self.fine(q.kp_fine, R, t, q.K, W, H, tv, d, image=q.image)
             d["fine_pose"] = q.unroll(R, t)
-        if v in ("base", "fine"):
+        if v == "base" or (v == "fine" and self.config.fine_warp):
             geo = d.get("fine_matches") if v == "fine" and self.config.fine_geometric else None
             R, t = self.warp(q.tensor.permute(1, 2, 0), R, t, q.K, W, H, tv, d, record=record, geo=geo)
         tv.t["total"] = shared_elapsed + (time.perf_counter() - t_v)
@@ -549,6 +673,8 @@ class _Query:
     roll: int = 0
     Rr: np.ndarray = field(default_factory=lambda: np.eye(3))
     kp: object = None
+    kp_fine: object = None
+    fine: bool = False  # Fine will run: extract its keypoints too
 
     def unroll(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A pose of the turned image as a pose of the image as given (copies)."""

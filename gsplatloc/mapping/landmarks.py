@@ -21,7 +21,9 @@ landmark is instead a point where XFeat actually fires in the mapping images:
    descriptors agree (cosine >= ``merge_similarity``) become one, positions averaged.
 
 Stored beside the map as ``landmarks.npz`` (xyz float32 [M,3], desc float16 [M,64],
-support uint8 [M]) and listed in map.json (docs/formats.md).
+support uint8 [M], triangulated uint8 [M]: 1 where the position comes from multi-view
+triangulation, 0 where from the rendered depth; absent in older files) and listed in
+map.json (docs/formats.md).
 """
 from __future__ import annotations
 
@@ -73,26 +75,37 @@ class LandmarkConfig:
 
 @dataclass
 class Landmarks:
-    """xyz [M,3] world points, desc [M,D] unit descriptors, support [M] views."""
+    """xyz [M,3] world points, desc [M,D] unit descriptors, support [M] views,
+    triangulated [M] bool (None: unknown, a file written before the field existed)."""
 
     xyz: torch.Tensor
     desc: torch.Tensor
     support: torch.Tensor
     meta: dict = dataclasses.field(default_factory=dict)
+    triangulated: Optional[torch.Tensor] = None
+
+    def precise(self) -> torch.Tensor:
+        """[M] bool: landmarks whose position was triangulated (all, when unknown)."""
+        if self.triangulated is None:
+            return torch.ones(len(self), dtype=torch.bool, device=self.xyz.device)
+        return self.triangulated.bool()
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
 
     def to(self, device) -> "Landmarks":
-        return Landmarks(self.xyz.to(device), self.desc.to(device), self.support.to(device), dict(self.meta))
+        tri = self.triangulated.to(device) if self.triangulated is not None else None
+        return Landmarks(self.xyz.to(device), self.desc.to(device), self.support.to(device), dict(self.meta), tri)
 
     def save(self, folder: Union[str, Path]) -> Path:
         path = Path(folder) / LANDMARKS_FILE
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
+                extra = {} if self.triangulated is None else {
+                    "triangulated": self.triangulated.cpu().to(torch.uint8).numpy()}
                 np.savez_compressed(fh, xyz=self.xyz.cpu().float().numpy(),
                                     desc=self.desc.cpu().half().numpy(),
-                                    support=self.support.cpu().clamp(0, 255).to(torch.uint8).numpy())
+                                    support=self.support.cpu().clamp(0, 255).to(torch.uint8).numpy(), **extra)
         return path
 
     @staticmethod
@@ -104,12 +117,16 @@ class Landmarks:
         try:
             with np.load(path) as z:
                 xyz, desc, sup = z["xyz"], z["desc"], z["support"]
+                tri = z["triangulated"] if "triangulated" in z.files else None
         except Exception as e:  # truncated / corrupt archive
             raise MapError(f"{path}: corrupt landmarks file ({str(e).splitlines()[0][:120]})") from None
-        if xyz.ndim != 2 or xyz.shape[1] != 3 or desc.shape[0] != xyz.shape[0] or sup.shape[0] != xyz.shape[0]:
-            raise MapError(f"{path}: inconsistent landmark arrays {xyz.shape}, {desc.shape}, {sup.shape}")
+        if xyz.ndim != 2 or xyz.shape[1] != 3 or desc.shape[0] != xyz.shape[0] or sup.shape[0] != xyz.shape[0] \
+                or (tri is not None and tri.shape != (xyz.shape[0],)):
+            raise MapError(f"{path}: inconsistent landmark arrays {xyz.shape}, {desc.shape}, {sup.shape}"
+                           + ("" if tri is None else f", {tri.shape}"))
         return Landmarks(torch.from_numpy(xyz).to(device), F.normalize(torch.from_numpy(desc).float(), dim=-1).to(device),
-                         torch.from_numpy(sup.astype(np.int64)).to(device))
+                         torch.from_numpy(sup.astype(np.int64)).to(device),
+                         triangulated=None if tri is None else torch.from_numpy(tri.astype(bool)).to(device))
 
 
 @dataclass
@@ -142,16 +159,15 @@ def build_landmarks(gmap, frames: Sequence, extractor, max_side: int, config: Op
     xyz, desc, owner, uv = torch.cat(xyz), torch.cat(desc), torch.cat(owner), torch.cat(uv)
     n_detected = len(xyz)
     support, fused, obs = _verify(views, xyz, desc, owner, cfg)
-    n_tri = 0
+    tri = torch.zeros(len(xyz), dtype=torch.bool)
     if cfg.triangulate:
         xyz, tri = _triangulate(views, xyz, owner, uv, obs, cfg)
-        n_tri = int(tri.sum())
     keep = support >= cfg.min_support
-    xyz, fused, support = xyz[keep], fused[keep], support[keep]
-    xyz, fused, support = _merge(xyz, fused, support, views, cfg)
-    meta = {"detected": n_detected, "verified": int(keep.sum()), "triangulated": n_tri, "landmarks": len(xyz),
+    xyz, fused, support, tri = xyz[keep], fused[keep], support[keep], tri[keep]
+    xyz, fused, support, tri = _merge(xyz, fused, support, tri, views, cfg)
+    meta = {"detected": n_detected, "verified": int(keep.sum()), "triangulated": int(tri.sum()), "landmarks": len(xyz),
             "views": len(frames), "time_s": round(time.time() - t0, 1), "config": dataclasses.asdict(cfg)}
-    return Landmarks(xyz, fused, support, meta)
+    return Landmarks(xyz, fused, support, meta, tri)
 
 
 def _detect_and_lift(gmap, frame, extractor, max_side: int, cfg: LandmarkConfig):
@@ -303,13 +319,14 @@ def _triangulate(views: list[_View], xyz: torch.Tensor, owner: torch.Tensor, uv:
     return out, tri
 
 
-def _merge(xyz: torch.Tensor, desc: torch.Tensor, support: torch.Tensor, views: list[_View],
-           cfg: LandmarkConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _merge(xyz: torch.Tensor, desc: torch.Tensor, support: torch.Tensor, tri: torch.Tensor, views: list[_View],
+           cfg: LandmarkConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """One landmark per voxel and descriptor cluster: in each voxel (``merge_px`` pixel
     equivalents at the median landmark depth) the best-supported landmark absorbs the
-    others whose descriptors agree; the rest stay as they are."""
+    others whose descriptors agree; the rest stay as they are. A merged landmark is
+    triangulated [M] when all its members were."""
     if len(xyz) == 0:
-        return xyz, desc, support
+        return xyz, desc, support, tri
     C = torch.stack([v.center for v in views])
     depth = float(torch.cdist(xyz, C).min(1).values.median())  # typical viewing distance
     size = cfg.merge_px * depth / float(views[0].K[0, 0])
@@ -329,5 +346,6 @@ def _merge(xyz: torch.Tensor, desc: torch.Tensor, support: torch.Tensor, views: 
     xs = torch.zeros_like(xyz).index_add_(0, target, xyz[order])
     ds = torch.zeros_like(desc).index_add_(0, target, desc[order])
     sp = torch.zeros_like(support).index_add_(0, target, support[order])
+    tr = torch.zeros(M, device=xyz.device).index_add_(0, target, tri[order].float())
     keep = cnt > 0
-    return xs[keep] / cnt[keep, None], F.normalize(ds[keep], dim=-1), sp[keep]
+    return xs[keep] / cnt[keep, None], F.normalize(ds[keep], dim=-1), sp[keep], tr[keep] >= cnt[keep]
