@@ -85,3 +85,4 @@ def guided_matches(kp_uv: np.ndarray, kp_desc: torch.Tensor, pt_uv: np.ndarray, 
     first[1:] = j[best_first][1:] != j[best_first][:-1]
     sel = best_first[first]
     return q[sel], j[sel], s[sel]
+

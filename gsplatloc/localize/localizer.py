@@ -104,7 +104,15 @@ class LocalizerConfig:
     # which landmarks Fine matches: only those triangulated from several views, or all
     # (also those placed by the rendered depth)
     fine_landmark_set: Literal["triangulated", "all"] = "triangulated"
-    fine_warp: bool = True  # Fine ends with the photometric warp (Base's refinement)
+    # Fine ends with the photometric warp (Base's refinement): "on", "off", or "auto" =
+    # the warped pose is kept only where the map's photometry explains the query well
+    # (aligned PSNR >= fine_warp_min_psnr, see Localizer.aligned_psnr), else Fine's
+    # matched pose. Measured (median cm, Fine without / with the warp / auto):
+    # strecha_entry-P10 0.93 / 7.02 / 0.93, ngp_fox 0.88 / 0.47 / 0.47, tum_fr3_cabinet
+    # 2.12 / 2.63 / 1.98, generated test room 6.5 / 1.23 / 1.23. Fine against the rendered
+    # feature map (no landmarks, the paper) always warps.
+    fine_warp: Literal["auto", "on", "off"] = "auto"
+    fine_warp_min_psnr: float = 30.0
     # ... the joint optimum kept only if it raises the photometric loss by at most this
     # fraction (measured: 0.90-1.15 on tum_fr3_cabinet, > 2.0 on a 400-iteration map whose
     # rendered features pull Fine off)
@@ -539,6 +547,32 @@ class Localizer:
             diag["warp_reference"] = out
         return res.R.double().cpu().numpy(), res.t.double().cpu().numpy()
 
+    def aligned_psnr(self, query: torch.Tensor, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
+                     timer: _Timer) -> float:
+        """PSNR (dB) of the render at (R, t) against the query [H,W,3] in [0,1], at the
+        warp's resolution, over the pixels the map covers (alpha >= the warp's
+        min_alpha), after a per-channel gain and bias fit (exposure): how well the map's
+        photometry explains this query once aligned. No ground truth involved."""
+        t0 = time.perf_counter()
+        side = self.config.warp_max_side
+        if side and max(width, height) > side:
+            s = side / max(width, height)
+            w2, h2 = max(MIN_QUERY_SIDE, round(width * s)), max(MIN_QUERY_SIDE, round(height * s))
+            query = F.interpolate(query.permute(2, 0, 1)[None], (h2, w2), mode="area")[0].permute(1, 2, 0)
+            K = resize_intrinsics(K, width, height, w2, h2)
+            width, height = w2, h2
+        out = self._render(R, t, K, width, height, features=False)
+        timer.add("render", t0)
+        ok = out.alpha >= self.config.warp.min_alpha
+        if int(ok.sum()) < MIN_VALID_PIXELS:
+            return float("-inf")
+        a = out.rgb.clamp(0, 1)[ok].double()
+        b = query.to(a.device)[ok].double()
+        am, bm = a.mean(0), b.mean(0)
+        gain = ((a - am) * (b - bm)).sum(0) / ((a - am) ** 2).sum(0).clamp_min(1e-12)
+        mse = float(((gain * (a - am) + bm - b) ** 2).mean())
+        return -10.0 * float(np.log10(max(mse, 1e-12)))
+
     # ------------------------------------------------------------------ entry points
     def localize(self, image: np.ndarray, K: np.ndarray, variant: str = "base",
                  prior: Optional[tuple[np.ndarray, np.ndarray]] = None, name: str = "query",
@@ -651,9 +685,16 @@ class Localizer:
         if v == "fine" and q.kp is not None and len(q.kp) >= self.config.pnp.min_inliers:
             R, t, n = self.fine(q.kp_fine, R, t, q.K, W, H, tv, d, image=q.image)
             d["fine_pose"] = q.unroll(R, t)
-        if v == "base" or (v == "fine" and self.config.fine_warp):
+        warp = self.config.fine_warp if d.get("fine_matching") == "landmarks" else "on"
+        if v == "base" or (v == "fine" and warp != "off"):
             geo = d.get("fine_matches") if v == "fine" and self.config.fine_geometric else None
+            Rf, tf = R, t
             R, t = self.warp(q.tensor.permute(1, 2, 0), R, t, q.K, W, H, tv, d, record=record, geo=geo)
+            if v == "fine" and warp == "auto":
+                d["warp_psnr"] = self.aligned_psnr(q.tensor.permute(1, 2, 0), R, t, q.K, W, H, tv)
+                d["fine_warp_kept"] = d["warp_psnr"] >= self.config.fine_warp_min_psnr
+                if not d["fine_warp_kept"]:
+                    R, t = Rf, tf
         tv.t["total"] = shared_elapsed + (time.perf_counter() - t_v)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             return LocalizationResult(name, False, None, None, n, tv.t, d, "non-finite pose")
