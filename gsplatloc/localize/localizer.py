@@ -690,7 +690,8 @@ class Localizer:
             geo = d.get("fine_matches") if v == "fine" and self.config.fine_geometric else None
             Rf, tf = R, t
             R, t = self.warp(q.tensor.permute(1, 2, 0), R, t, q.K, W, H, tv, d, record=record, geo=geo)
-            if v == "fine" and warp == "auto":
+            if v == "fine" and warp == "auto" and d.get("fine_matches") is not None:
+                # (when Fine's matching found no pose, the warp's is the only refinement)
                 d["warp_psnr"] = self.aligned_psnr(q.tensor.permute(1, 2, 0), R, t, q.K, W, H, tv)
                 d["fine_warp_kept"] = d["warp_psnr"] >= self.config.fine_warp_min_psnr
                 if not d["fine_warp_kept"]:

@@ -114,3 +114,23 @@ def test_maps_without_landmarks_use_the_gaussians(room_map):
 
 def test_landmarks_load_returns_none_without_a_file(tmp_path):
     assert Landmarks.load(tmp_path) is None
+
+
+def test_triangulated_flag_round_trip_and_older_files(landmarks, tmp_path):
+    """Which landmarks were triangulated is stored; a file written before the field
+    existed loads with every landmark counted as precise."""
+    lm = landmarks
+    assert lm.triangulated is not None and lm.triangulated.dtype == torch.bool
+    assert int(lm.triangulated.sum()) == lm.meta["triangulated"] and 0 < lm.meta["triangulated"] < len(lm)
+    lm.save(tmp_path)
+    back = Landmarks.load(tmp_path)
+    assert torch.equal(back.triangulated, lm.triangulated) and torch.equal(back.precise(), lm.triangulated)
+    with np.load(tmp_path / LANDMARKS_FILE) as z:
+        old = {k: z[k] for k in ("xyz", "desc", "support")}
+    np.savez_compressed(tmp_path / LANDMARKS_FILE, **old)
+    back = Landmarks.load(tmp_path)
+    assert back.triangulated is None and bool(back.precise().all()) and len(back) == len(lm)
+    bad = dict(old, triangulated=np.ones(len(lm) + 1, np.uint8))
+    np.savez_compressed(tmp_path / LANDMARKS_FILE, **bad)
+    with pytest.raises(MapError, match="inconsistent"):
+        Landmarks.load(tmp_path)

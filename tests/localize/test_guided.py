@@ -1,0 +1,115 @@
+"""Fine's render-and-match: projection of landmarks at a pose (with occlusion by the
+rendered surface), pose-guided matching, and Fine on the generated room."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from gsplatloc.geometry import rotation_from_axis_angle
+from gsplatloc.localize import Localizer, LocalizerConfig
+from gsplatloc.localize.guided import guided_matches, project_points
+from gsplatloc.mapping import GaussianMap
+from helpers import pose_errors
+
+K = np.array([[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]])
+
+
+def test_project_points_keeps_visible_points_only():
+    xyz = np.array([[0.0, 0, 2], [0.1, -0.2, 4], [0, 0, -1], [5, 0, 1], [0.0, 0, 6]])
+    idx, uv = project_points(xyz, np.eye(3), np.zeros(3), K, 100, 80)
+    assert idx.tolist() == [0, 1, 4]  # behind the camera and outside the image dropped
+    np.testing.assert_allclose(uv[1], [50 + 100 * 0.1 / 4, 40 - 100 * 0.2 / 4])
+    # a rendered surface at depth 3 everywhere hides the points behind it (5 % tolerance)
+    depth = np.full((20, 25), 3.0)
+    Kd = K.copy()
+    Kd[:2] /= 4
+    idx, _ = project_points(xyz, np.eye(3), np.zeros(3), K, 100, 80, depth, Kd)
+    assert idx.tolist() == [0]
+    # empty render pixels (depth 0) hide nothing
+    idx, _ = project_points(xyz, np.eye(3), np.zeros(3), K, 100, 80, np.zeros((20, 25)), Kd)
+    assert idx.tolist() == [0, 1, 4]
+    # a translated camera: the same point projects where the pinhole model says
+    R = rotation_from_axis_angle(np.array([0.0, 0.1, 0.0]))
+    t = np.array([0.2, 0.0, 0.5])
+    idx, uv = project_points(xyz[:1], R, t, K, 100, 80)
+    Xc = R @ xyz[0] + t
+    np.testing.assert_allclose(uv[0], (K @ Xc)[:2] / Xc[2])
+
+
+def _unit(n, d=16, seed=0):
+    return F.normalize(torch.randn(n, d, generator=torch.Generator().manual_seed(seed)), dim=-1)
+
+
+def test_guided_matches_only_look_within_the_radius():
+    desc = _unit(3)
+    kp_uv = np.array([[10.0, 10], [50, 50], [90, 20]])
+    # point 0 = keypoint 0's descriptor 3 px away; point 1 = keypoint 1's descriptor but
+    # 30 px away; point 2 near keypoint 1 with a random descriptor
+    pt_uv = np.array([[13.0, 10], [80, 50], [51, 50]])
+    pt_desc = torch.stack([desc[0], desc[1], _unit(1, seed=5)[0]])
+    q, j, s = guided_matches(kp_uv, desc, pt_uv, pt_desc, radius=8.0, min_similarity=0.9)
+    assert q.tolist() == [0] and j.tolist() == [0] and s[0] == pytest.approx(1.0, abs=1e-5)
+    q, j, _ = guided_matches(kp_uv, desc, pt_uv, pt_desc, radius=40.0, min_similarity=0.9)
+    assert sorted(zip(q.tolist(), j.tolist())) == [(0, 0), (1, 1)]
+
+
+def test_guided_matches_ratio_and_one_to_one():
+    base = _unit(1)[0]
+    near = F.normalize(base + 0.05 * _unit(1, seed=1)[0], dim=0)
+    kp_desc = torch.stack([base, near])
+    kp_uv = np.array([[10.0, 10], [12, 10]])
+    # one point: both keypoints want it, the more similar one keeps it
+    q, j, _ = guided_matches(kp_uv, kp_desc, np.array([[11.0, 10]]), base[None], radius=5.0, min_similarity=0.5)
+    assert q.tolist() == [0] and j.tolist() == [0]
+    # two nearly identical points: the ratio test rejects the ambiguous keypoint
+    pts = torch.stack([base, F.normalize(base + 0.01 * _unit(1, seed=2)[0], dim=0)])
+    pt_uv = np.array([[10.0, 11], [10, 9]])
+    q, _, _ = guided_matches(kp_uv[1:], kp_desc[1:], pt_uv, pts, radius=5.0, min_similarity=0.5, ratio=0.8)
+    assert len(q) == 0
+    q, _, _ = guided_matches(kp_uv[1:], kp_desc[1:], pt_uv, pts, radius=5.0, min_similarity=0.5, ratio=None)
+    assert len(q) == 1
+    e = guided_matches(np.zeros((0, 2)), kp_desc[:0], pt_uv, pts, radius=5.0)
+    assert all(len(a) == 0 for a in e)
+
+
+def _perturbed(f, rng, cm=5.0, deg=1.0):
+    a, d = rng.normal(size=3), rng.normal(size=3)
+    C = f.center + d / np.linalg.norm(d) * cm / 100
+    R = rotation_from_axis_angle(a / np.linalg.norm(a) * np.radians(deg)) @ f.R
+    return R, -R @ C
+
+
+def test_fine_against_landmarks_refines_a_perturbed_pose(room_map, room_scene):
+    """From the truth moved 5 cm / 1 deg: Fine (landmarks, warp kept where the aligned
+    render explains the query) ends near the truth; the paper's feature-map Fine too."""
+    gm = room_map[0]
+    rng = np.random.default_rng(0)
+    priors = [_perturbed(f, rng) for f in room_scene.queries]
+    auto = Localizer(gm, "cpu")
+    feats = Localizer(gm, "cpu", LocalizerConfig(fine_matching="features"))
+    errs = {"auto": [], "features": []}
+    for f, prior in zip(room_scene.queries, priors):
+        for name, loc in (("auto", auto), ("features", feats)):
+            r = loc.localize(f.load_image(), f.camera.K, variant="fine", prior=prior)
+            assert r.localized
+            assert r.diagnostics["fine_matching"] == ("landmarks" if name == "auto" else "features")
+            errs[name].append(pose_errors(r.R, r.t, f.R, f.t))
+        if "warp_psnr" in r.diagnostics:
+            assert r.diagnostics["fine_warp_kept"] == (r.diagnostics["warp_psnr"] >= 30.0)
+    # measured on this map (5 cm / 1 deg start): auto 1.08 cm / 0.11 deg, features
+    # 1.23 cm / 0.19 deg median over the 6 queries
+    for name, e in errs.items():
+        t, rot = np.median([x[0] for x in e]), np.median([x[1] for x in e])
+        assert t < 0.025 and rot < 0.4, (name, t, rot)
+
+
+def test_fine_without_landmarks_matches_rendered_features(room_map):
+    gm = room_map[0]
+    plain = GaussianMap(**gm.tensors(), meta=dict(gm.meta))
+    assert Localizer(plain, "cpu").fine_matching == "features"
+    assert Localizer(gm, "cpu").fine_matching == "landmarks"
+    loc = Localizer(plain, "cpu", LocalizerConfig(fine_matching="landmarks"))
+    with pytest.raises(Exception, match="no landmarks"):
+        loc.fine(None, np.eye(3), np.zeros(3), K, 100, 80, None, {})
