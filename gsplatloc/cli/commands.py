@@ -23,6 +23,8 @@ def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
         overrides["max_side"] = args.render_side
     if getattr(args, "depth_weight", None) is not None:
         overrides["depth_weight"] = args.depth_weight
+    if getattr(args, "sparse_depth_weight", None) is not None:
+        overrides["sparse_depth_weight"] = args.sparse_depth_weight
     overrides["seed"] = getattr(args, "seed", 0)
     import dataclasses
 

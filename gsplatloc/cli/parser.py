@@ -66,6 +66,8 @@ def _add_build_map(sub) -> None:
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--depth-weight", type=float, default=None, help="L1 depth supervision weight (RGB-D scenes)")
+    p.add_argument("--sparse-depth-weight", type=float, default=None,
+                   help="relative-depth supervision weight at the scene's 3D points (SfM points)")
     p.add_argument("--init-points", type=Path, default=None, help="initial point cloud (.ply/.pcd) in the scene's frame")
     p.add_argument("--query-every", type=_positive_int, default=None,
                    help="photo folders: hold every K-th image out as a query")

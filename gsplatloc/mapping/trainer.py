@@ -63,6 +63,11 @@ class TrainConfig:
     feature_fraction: float = 1.0 / 16
     feature_init: Literal["sample", "zero"] = "sample"  # sample: XFeat of the frames seeing each point
     depth_weight: float = 0.0
+    # sparse depth supervision from the scene's 3D points (SfM / triangulated): each
+    # mapping view's nearest points (per sparse_depth_cell px cell) give the rendered
+    # depth a target; L1 on the relative error, this weight (0 = off)
+    sparse_depth_weight: float = 0.0
+    sparse_depth_cell: int = 4
     init_opacity: float = 0.1
     max_init_points: int = 100_000
     max_gaussians: int = 80_000  # CPU budget; the CUDA defaults allow 1M
@@ -84,11 +89,13 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_config(self, integers=("iterations", "max_side", "feature_max_side", "sh_degree", "sh_increase_every",
-                                     "max_init_points", "max_gaussians", "seed", "checkpoint_every"),
+                                     "max_init_points", "max_gaussians", "seed", "checkpoint_every",
+                                     "sparse_depth_cell"),
                      positive=("iterations", "max_side", "feature_max_side", "sh_increase_every", "max_init_points",
                                "max_gaussians", "lr_means", "lr_quats", "lr_scales", "lr_opacity", "lr_sh",
                                "lr_features", "feature_fraction"),
-                     nonnegative=("feature_weight", "depth_weight", "lr_means_final", "checkpoint_every"),
+                     nonnegative=("feature_weight", "depth_weight", "lr_means_final", "checkpoint_every",
+                                  "sparse_depth_weight"),
                      unit=("lambda_dssim", "feature_fraction", "init_opacity"))
         if not 0 <= self.sh_degree <= 3:
             raise ConfigError(f"TrainConfig.sh_degree = {self.sh_degree}: must be 0..3")
@@ -133,6 +140,8 @@ class TrainView:
     xfeat: torch.Tensor  # [64,h,w] half, XFeat map at feature resolution
     feat_size: tuple  # (W_f, H_f): the image size the XFeat map was computed at
     depth: Optional[torch.Tensor] = None  # [H,W] scene units, 0 invalid
+    sparse_pix: Optional[torch.Tensor] = None  # [P] flat training-pixel indices with a point depth ...
+    sparse_depth: Optional[torch.Tensor] = None  # ... [P] its depth (scene units)
 
     @property
     def image(self) -> torch.Tensor:
@@ -165,6 +174,31 @@ def prepare_views(frames: list[Frame], cfg: TrainConfig, desc: str = "XFeat maps
             depth=depth,
         ))
     return views
+
+
+def sparse_depth_targets(points: np.ndarray, view: TrainView, cell: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
+    """The scene points [N,3] a view sees, as (flat pixel indices [P], depths [P]) at
+    training resolution: in front, inside, and within 5 % of the nearest point of their
+    ``cell`` x ``cell`` pixel cell (a z-buffer: points behind the visible surface go)."""
+    H, W = view.image_u8.shape[:2]
+    vm = view.viewmat.double().cpu().numpy()
+    K = view.K.double().cpu().numpy()
+    Xc = points @ vm[:3, :3].T + vm[:3, 3]
+    z = Xc[:, 2]
+    front = z > 1e-6
+    u = K[0, 0] * Xc[front, 0] / z[front] + K[0, 2]
+    v = K[1, 1] * Xc[front, 1] / z[front] + K[1, 2]
+    z = z[front]
+    ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    u, v, z = u[ok], v[ok], z[ok]
+    cw = (W + cell - 1) // cell
+    cid = (v // cell).astype(np.int64) * cw + (u // cell).astype(np.int64)
+    zmin = np.full(cw * ((H + cell - 1) // cell), np.inf)
+    np.minimum.at(zmin, cid, z)
+    keep = z <= 1.05 * zmin[cid]
+    pix = v[keep].astype(np.int64) * W + u[keep].astype(np.int64)
+    dev = view.image_u8.device
+    return torch.from_numpy(pix).to(dev), torch.from_numpy(z[keep]).float().to(dev)
 
 
 def feature_targets(view: TrainView, pix: torch.Tensor, width: int, height: int) -> torch.Tensor:
@@ -286,6 +320,12 @@ class Trainer:
                 pred = F.adaptive_avg_pool2d(out.features.permute(2, 0, 1)[None], (h, w))[0]
                 floss = (pred - view.xfeat.float()).abs().mean()
             loss = loss + cfg.feature_weight * floss
+        if cfg.sparse_depth_weight > 0 and view.sparse_pix is not None and len(view.sparse_pix):
+            d = out.depth.reshape(-1)[view.sparse_pix]
+            a = out.alpha.detach().reshape(-1)[view.sparse_pix] > 0.5
+            if a.any():
+                rel = (d[a] - view.sparse_depth[a]).abs() / view.sparse_depth[a]
+                loss = loss + cfg.sparse_depth_weight * rel.mean()
         if cfg.depth_weight > 0 and view.depth is not None:
             valid = (view.depth > 0) & (out.alpha.detach() > 0.5)
             if valid.any():
@@ -406,6 +446,9 @@ def build_map(scene: Scene, config: Optional[TrainConfig] = None, out: Optional[
     t0 = time.time()
     need_depth = cfg.depth_weight > 0 or cfg.feature_init == "sample"
     views = prepare_views(scene.mapping, cfg, progress=progress, with_depth=need_depth)
+    if cfg.sparse_depth_weight > 0 and len(scene.points):
+        for v in views:
+            v.sparse_pix, v.sparse_depth = sparse_depth_targets(scene.points, v, cfg.sparse_depth_cell)
     t_feat = time.time() - t0
     extent = scene_extent(scene.mapping)
     ckpt = None
@@ -491,7 +534,7 @@ def _training_meta(cfg: TrainConfig, scene: Scene, extent: float, t_feat: float,
     return {
         "iterations": cfg.iterations, "max_side": cfg.max_side, "feature_max_side": cfg.feature_max_side,
         "feature_loss": cfg.feature_loss, "feature_init": cfg.feature_init, "sh_degree": cfg.sh_degree,
-        "depth_weight": cfg.depth_weight, "seed": cfg.seed, "device": cfg.device,
+        "depth_weight": cfg.depth_weight, "sparse_depth_weight": cfg.sparse_depth_weight, "seed": cfg.seed, "device": cfg.device,
         "num_mapping_frames": len(scene.mapping), "extent": extent,
         "time_s": {"xfeat": round(t_feat, 2), "train": round(t_train, 2)},
         "densify": cfg.densify.to_dict(),

@@ -146,3 +146,48 @@ def test_scene_without_points_is_a_clear_error(tiny_scene):
     empty = dataclasses.replace(tiny_scene, points=np.zeros((0, 3)), colors=np.zeros((0, 3), np.uint8))
     with pytest.raises(MapError, match="no initial points"):
         build_map(empty, TrainConfig(iterations=2, device="cpu"), progress=False)
+
+
+def test_sparse_depth_targets_keep_the_nearest_points(tiny_scene):
+    """A view's depth targets: the points it sees, minus those hidden behind a nearer
+    point of the same cell."""
+    from gsplatloc.mapping.trainer import sparse_depth_targets
+
+    cfg = TrainConfig(max_side=128, feature_max_side=128, device="cpu").resolved()
+    view = prepare_views(tiny_scene.mapping[:1], cfg, progress=False)[0]
+    H, W = view.image_u8.shape[:2]
+    vm, K = view.viewmat.double().numpy(), view.K.double().numpy()
+    Rt, t = vm[:3, :3].T, vm[:3, 3]
+    # camera-frame points: two on one pixel ray (2 and 4 units), one elsewhere, one behind
+    rays = np.array([[(10.5 - K[0, 2]) / K[0, 0], (20.5 - K[1, 2]) / K[1, 1], 1.0],
+                     [(60.5 - K[0, 2]) / K[0, 0], (50.5 - K[1, 2]) / K[1, 1], 1.0]])
+    cam = np.array([rays[0] * 2.0, rays[0] * 4.0, rays[1] * 3.0, [0, 0, -1.0]])
+    world = (cam - t) @ Rt.T
+    pix, depth = sparse_depth_targets(world, view, cell=4)
+    assert sorted(zip(pix.tolist(), np.round(depth.numpy(), 4).tolist())) == [(20 * W + 10, 2.0), (50 * W + 60, 3.0)]
+
+
+def test_sparse_depth_supervision_pulls_rendered_depth_to_the_points(tiny_scene):
+    """Training with the points' depths as targets leaves the rendered depth closer to
+    them than training without (same seed, same steps)."""
+    from gsplatloc.mapping.trainer import sparse_depth_targets
+
+    errs = {}
+    for w in (0.0, 1.0):
+        cfg = TrainConfig(iterations=60, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
+                          feature_weight=0.0, sparse_depth_weight=w, checkpoint_every=0, landmarks=False).resolved()
+        views = prepare_views(tiny_scene.mapping, cfg, progress=False)
+        for v in views:
+            v.sparse_pix, v.sparse_depth = sparse_depth_targets(tiny_scene.points, v, cfg.sparse_depth_cell)
+        gm = initial_map(tiny_scene, cfg, views, np.random.default_rng(0))
+        tr = Trainer(gm, views, cfg, scene_extent(tiny_scene.mapping))
+        while tr.step < cfg.iterations:
+            tr.train_step()
+        e = []
+        with torch.no_grad():
+            for v in views:
+                out = tr.render(v, features=False)
+                d = out.depth.reshape(-1)[v.sparse_pix]
+                e.append(((d - v.sparse_depth).abs() / v.sparse_depth).numpy())
+        errs[w] = float(np.median(np.concatenate(e)))
+    assert errs[1.0] < 0.8 * errs[0.0], errs
