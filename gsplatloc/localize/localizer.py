@@ -101,9 +101,12 @@ class LocalizerConfig:
     fine_landmark_similarity: float = 0.6
     fine_landmark_ratio: Optional[float] = 0.95
     fine_landmark_reproj_error: float = 3.0  # PnP threshold (px at 640) on guided landmark matches
-    # which landmarks Fine matches: only those triangulated from several views, or all
-    # (also those placed by the rendered depth)
-    fine_landmark_set: Literal["triangulated", "all"] = "triangulated"
+    # which landmarks Fine matches: all, or only those triangulated from several views
+    # (not those placed by the rendered depth). Measured (Fine median cm, all /
+    # triangulated) on maps with sparse depth supervision: ngp_fox 0.239 / 0.276,
+    # strecha_entry-P10 1.89 / 2.09, tum_fr3_cabinet 1.53 / 1.54; without it (rendered
+    # depth 8-16% off) triangulated won on ngp_fox (0.88 vs 0.95) and strecha (0.93 vs 3.45)
+    fine_landmark_set: Literal["triangulated", "all"] = "all"
     # Fine ends with the photometric warp (Base's refinement): "on", "off", or "auto" =
     # the warped pose is kept only where the map's photometry explains the query well
     # (aligned PSNR >= fine_warp_min_psnr, see Localizer.aligned_psnr), else Fine's

@@ -65,8 +65,11 @@ class TrainConfig:
     depth_weight: float = 0.0
     # sparse depth supervision from the scene's 3D points (SfM / triangulated): each
     # mapping view's nearest points (per sparse_depth_cell px cell) give the rendered
-    # depth a target; L1 on the relative error, this weight (0 = off)
-    sparse_depth_weight: float = 0.0
+    # depth a target; L1 on the relative error, this weight (0 = off). Measured with the
+    # CPU defaults (rendered depth error at the query views, 0 -> 0.2): ngp_fox 16.3% ->
+    # 1.0% (Fine 0.47 -> 0.28 cm), tum_fr3_cabinet 8.2% -> 2.2% (Fine 1.98 -> 1.54 cm),
+    # strecha_entry-P10 0.9% -> 0.27% (Fine 0.93 -> 2.09 cm, 3 queries); PSNR unchanged
+    sparse_depth_weight: float = 0.2
     sparse_depth_cell: int = 4
     init_opacity: float = 0.1
     max_init_points: int = 100_000
