@@ -99,8 +99,14 @@ class LocalizerConfig:
     fine_top_k: int = 4096  # query keypoints for guided matching (Coarse uses the first top_k)
     fine_radius_px: tuple = (12.0, 6.0, 4.0)  # search radius per iteration (px at 640; the last repeats)
     fine_landmark_similarity: float = 0.6
-    fine_landmark_ratio: Optional[float] = 0.95
-    fine_landmark_reproj_error: float = 3.0  # PnP threshold (px at 640) on guided landmark matches
+    # ratio test among a keypoint's candidates (None: off) and the PnP threshold (px at
+    # 640) on the guided matches. Measured (Fine median cm / deg; tum_fr3_cabinet,
+    # strecha_entry-P10, ngp_fox): 3 px + ratio 0.95: 1.53 / 0.654, 1.89 / 0.040, 0.239 /
+    # 0.027; 5 px + 0.95: 1.16 / 0.547, 1.75 / 0.036, 0.254 / 0.030; 8 px + 0.95: 1.40,
+    # 1.83, 0.270; 3 px, no ratio: 1.38 / 0.595, 1.85 / 0.041, 0.219 / 0.029; 5 px, no
+    # ratio: 1.05 / 0.494, 1.72 / 0.025, 0.242 / 0.030 (taken)
+    fine_landmark_ratio: Optional[float] = None
+    fine_landmark_reproj_error: float = 5.0
     # which landmarks Fine matches: all, or only those triangulated from several views
     # (not those placed by the rendered depth). Measured (Fine median cm, all /
     # triangulated) on maps with sparse depth supervision: ngp_fox 0.239 / 0.276,
