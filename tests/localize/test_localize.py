@@ -14,8 +14,9 @@ from helpers import pose_errors
 # over its 6 queries, translation cm / rotation deg, on two maps that differ only in the
 # random stream of their splits: Coarse 8.44 / 1.86 and 5.40 / 1.15 (recall 10 cm 5 deg 3/6,
 # 5/6), Base 0.94 / 0.160 and 0.99 / 0.128 (2 cm 2 deg 5/6), Fine 1.03 / 0.177 and
-# 1.04 / 0.131 (5/6). Tolerances: about 2.5x the worse figure (Coarse: 1.4x / 1.6x, its
-# spread between maps is wide).
+# 1.04 / 0.131 (5/6). With sparse depth supervision and Fine against the landmarks:
+# Coarse 7.12 / 1.23, Base 0.96 / 0.189 (5/6), Fine 0.98 / 0.176 (4/6). Tolerances: about
+# 2.5x the worse figure (Coarse: 1.4x / 1.6x, its spread between maps is wide).
 
 
 @pytest.fixture(scope="module")
