@@ -16,6 +16,9 @@
 #include <torch/extension.h>
 
 #include <omp.h>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 #include <algorithm>
 #include <cmath>
@@ -172,52 +175,73 @@ inline float exp_neg(float x) {
 }
 inline double exp_neg(double x) { return std::exp(x); }
 
-constexpr int SBP = SB * SB;  // pixels per sub-block
+constexpr int SBP = SB * SB;  // pixels per sub-block (lanes of the vector loops)
+static_assert(SBP == 16, "the vector code holds one 4x4 sub-block in 16 lanes");
 
-// Contributors of the pixels of one sub-block, front to back: Gaussian (local index),
-// alpha (0.99 where clamped) and weight w = alpha T.
+// The 16 pixels of one sub-block, lane p = (x0 + p % SB, y0 + p / SB).
 template <typename S>
-struct Contribs {
-  std::vector<int> idx;  // [SBP, cap]
-  std::vector<S> alpha, w;
-  int cap = 0;
-  int count[SBP];
+struct Lanes {
+  S px[SBP], py[SBP];   // pixel centres
+  int64_t pix[SBP];     // flat pixel index, -1 outside the image
+  uint32_t valid = 0;   // bit p: lane p inside the image
 
-  void reserve(int n) {
-    if (n > cap) {
-      cap = n;
-      idx.resize(size_t(SBP) * cap);
-      alpha.resize(size_t(SBP) * cap);
-      w.resize(size_t(SBP) * cap);
+  Lanes(int x0, int y0, const Grid& gr) {
+    for (int p = 0; p < SBP; ++p) {
+      const int x = x0 + p % SB, y = y0 + p / SB;
+      px[p] = S(x + 0.5);
+      py[p] = S(y + 0.5);
+      const bool in = x < gr.width && y < gr.height;
+      pix[p] = in ? int64_t(y) * gr.width + x : -1;
+      valid |= uint32_t(in) << p;
     }
   }
 };
 
-// Evaluates the sub-block's Gaussians at its pixel centres, vectorised over the pixels.
+// The sub-block's contributions as dense rows, front to back: one row per listed
+// Gaussian that contributes to at least one of the 16 pixels, holding its tile-local
+// index, the bit mask of the pixels it contributes to, and per lane its weight
+// w = alpha T (0 where it does not contribute) and alpha (0.99 where clamped).
 template <typename S>
-void contributors(const TileLists<S>& tl, const std::vector<int>& lst, int x0, int y0,
-                  const Grid& gr, Contribs<S>& cb) {
-  S px[SBP], py[SBP], T[SBP], al[SBP], wt[SBP];
-  int live_n = 0;
+struct Rows {
+  std::vector<int> idx;
+  std::vector<uint32_t> mask;
+  std::vector<S> w, alpha;  // [cap, 16]
+  int n = 0, cap = 0;
+
+  void reserve(int m) {
+    if (m > cap) {
+      cap = m;
+      idx.resize(cap);
+      mask.resize(cap);
+      w.resize(size_t(cap) * SBP);
+      alpha.resize(size_t(cap) * SBP);
+    }
+    n = 0;
+  }
+  const S* w_row(int r) const { return w.data() + size_t(r) * SBP; }
+  const S* alpha_row(int r) const { return alpha.data() + size_t(r) * SBP; }
+};
+
+// Evaluates the sub-block's Gaussians (list `lst`, front to back) at its pixel centres,
+// vectorised over the 16 lanes, and fills `rw`; stops when every pixel has stopped.
+template <typename S>
+void sub_block_rows(const TileLists<S>& tl, const std::vector<int>& lst, const Lanes<S>& ln,
+                    Rows<S>& rw) {
+  S T[SBP], al[SBP], wt[SBP];
   bool live[SBP];
   for (int p = 0; p < SBP; ++p) {
-    const int x = x0 + p % SB, y = y0 + p / SB;
-    px[p] = S(x + 0.5);
-    py[p] = S(y + 0.5);
     T[p] = S(1);
-    live[p] = x < gr.width && y < gr.height;
-    live_n += live[p];
-    cb.count[p] = 0;
+    live[p] = (ln.valid >> p) & 1;
   }
-  cb.reserve(int(lst.size()));
-  const int cap = cb.cap;
+  rw.reserve(int(lst.size()));
+  int live_n = __builtin_popcount(ln.valid);
   for (int l : lst) {
     if (live_n == 0) break;
     const Packed<S>& e = tl.g[l];
-    int hits = 0, stops = 0;
-#pragma omp simd reduction(+ : hits, stops)
+    uint32_t take_bits = 0;
+    int stops = 0;
     for (int p = 0; p < SBP; ++p) {
-      const S dx = px[p] - e.mx, dy = py[p] - e.my;
+      const S dx = ln.px[p] - e.mx, dy = ln.py[p] - e.my;
       const S q = e.a * dx * dx + S(2) * e.b * dx * dy + e.c * dy * dy;
       S a = q <= e.qmax ? e.o * exp_neg(S(-0.5) * q) : S(0);
       a = std::min(a, S(ALPHA_MAX));
@@ -229,26 +253,22 @@ void contributors(const TileLists<S>& tl, const std::vector<int>& lst, int x0, i
       wt[p] = take ? a * T[p] : S(0);
       T[p] = take ? nT : T[p];
       live[p] = live[p] && !stop;
-      hits += take;
+      take_bits |= uint32_t(take) << p;
       stops += stop;
     }
     live_n -= stops;
-    if (hits == 0) continue;
-    for (int p = 0; p < SBP; ++p) {
-      if (wt[p] == S(0)) continue;
-      const int k = p * cap + cb.count[p]++;
-      cb.idx[k] = l;
-      cb.alpha[k] = al[p];
-      cb.w[k] = wt[p];
-    }
+    if (take_bits == 0) continue;
+    const int r = rw.n++;
+    rw.idx[r] = l;
+    rw.mask[r] = take_bits;
+    std::copy(wt, wt + SBP, rw.w.data() + size_t(r) * SBP);
+    std::copy(al, al + SBP, rw.alpha.data() + size_t(r) * SBP);
   }
 }
 
-// float: the same evaluation with explicit 16-lane vectors (GCC/Clang vector extensions;
-// AVX-512 or pairs of AVX2 registers under -march=native), one lane per pixel.
+// float: 16-lane vectors (GCC/Clang vector extensions), one lane per pixel.
 typedef float vf16 __attribute__((vector_size(64)));
 typedef int32_t vi16 __attribute__((vector_size(64)));
-static_assert(SBP == 16, "the vector path holds one 4x4 sub-block");
 
 inline vf16 exp_neg_v(vf16 x) {  // e^x for x <= 0, as exp_neg
   // e^-30 = 1e-13 is far below 1/255; a lower floor would produce denormals (slow)
@@ -268,22 +288,35 @@ inline vf16 exp_neg_v(vf16 x) {  // e^x for x <= 0, as exp_neg
   return y * reinterpret_cast<const vf16&>(bits);
 }
 
+inline vf16 load16(const float* p) {
+  vf16 v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+inline void store16(float* p, vf16 v) { std::memcpy(p, &v, sizeof(v)); }
+
+// Bit p set where lane p of the comparison result is true.
+inline uint32_t lane_bits(vi16 m) {
+#if defined(__AVX512F__)
+  return _mm512_movepi32_mask(reinterpret_cast<__m512i&>(m));
+#else
+  uint32_t b = 0;
+  for (int p = 0; p < SBP; ++p) b |= uint32_t(m[p] & 1) << p;
+  return b;
+#endif
+}
+
 template <>
-void contributors<float>(const TileLists<float>& tl, const std::vector<int>& lst, int x0,
-                         int y0, const Grid& gr, Contribs<float>& cb) {
-  vf16 px, py, T;
+void sub_block_rows<float>(const TileLists<float>& tl, const std::vector<int>& lst,
+                           const Lanes<float>& ln, Rows<float>& rw) {
+  const vf16 px = load16(ln.px), py = load16(ln.py);
+  vf16 T = vf16{} + 1.0f;
   vi16 live;
-  for (int p = 0; p < SBP; ++p) {
-    const int x = x0 + p % SB, y = y0 + p / SB;
-    px[p] = float(x + 0.5);
-    py[p] = float(y + 0.5);
-    T[p] = 1.0f;
-    live[p] = (x < gr.width && y < gr.height) ? -1 : 0;
-    cb.count[p] = 0;
-  }
-  cb.reserve(int(lst.size()));
-  const int cap = cb.cap;
+  for (int p = 0; p < SBP; ++p) live[p] = ((ln.valid >> p) & 1) ? -1 : 0;
+  uint32_t alive = ln.valid;
+  rw.reserve(int(lst.size()));
   for (int l : lst) {
+    if (!alive) break;
     const Packed<float>& e = tl.g[l];
     const vf16 dx = px - e.mx, dy = py - e.my;
     const vf16 q = e.a * dx * dx + (2.0f * e.b) * dx * dy + e.c * dy * dy;
@@ -294,23 +327,17 @@ void contributors<float>(const TileLists<float>& tl, const std::vector<int>& lst
     const vi16 use = live & (a >= float(ALPHA_MIN));
     const vi16 stop = use & (nT <= float(T_MIN));
     const vi16 take = use & ~stop;
+    live &= ~stop;
+    alive = lane_bits(live);
+    const uint32_t bits = lane_bits(take);
+    if (!bits) continue;
     const vf16 wt = take ? a * T : vf16{};
     T = take ? nT : T;
-    live &= ~stop;
-    unsigned bits = 0, alive = 0;
-    for (int p = 0; p < SBP; ++p) {
-      bits |= unsigned(take[p] & 1) << p;
-      alive |= unsigned(live[p] & 1) << p;
-    }
-    while (bits) {
-      const int p = __builtin_ctz(bits);
-      bits &= bits - 1;
-      const int k = p * cap + cb.count[p]++;
-      cb.idx[k] = l;
-      cb.alpha[k] = a[p];
-      cb.w[k] = wt[p];
-    }
-    if (!alive) break;
+    const int r = rw.n++;
+    rw.idx[r] = l;
+    rw.mask[r] = bits;
+    store16(rw.w.data() + size_t(r) * SBP, wt);
+    store16(rw.alpha.data() + size_t(r) * SBP, a);
   }
 }
 
@@ -327,48 +354,65 @@ struct FwdArgs {
   int D;
 };
 
-// Sums the contributions of pixel p of the sub-block; writes its outputs.
-template <typename S, int DC>
-inline void forward_pixel(const TileLists<S>& tl, const Contribs<S>& cb, int p, int64_t pix,
-                          const FwdArgs<S>& a) {
-  const int D = DC > 0 ? DC : a.D;
-  S acc[NB] = {0, 0, 0, 0, 0};
-  const int64_t row = a.pixel_slot ? a.pixel_slot[pix] : pix;
-  S* fo = (D > 0 && row >= 0) ? a.feat_out + row * D : nullptr;
-  S facc[DC > 0 ? DC : 1];
-  if (DC > 0)
-    for (int d = 0; d < DC; ++d) facc[d] = 0;
-  else if (fo)
-    std::fill(fo, fo + D, S(0));
-  const int n = cb.count[p];
-  const int* ids = cb.idx.data() + size_t(p) * cb.cap;
-  const S* ws = cb.w.data() + size_t(p) * cb.cap;
-  for (int k = 0; k < n; ++k) {
-    const int l = ids[k];
-    const S w = ws[k];
-    const S* v = tl.base[l];
-    for (int c = 0; c < NB; ++c) acc[c] += w * v[c];
-    if (fo) {
-      const S* f = tl.feat[l];
-      if (DC > 0) {
-#pragma omp simd
-        for (int d = 0; d < DC; ++d) facc[d] += w * f[d];
-      } else {
-#pragma omp simd
-        for (int d = 0; d < D; ++d) fo[d] += w * f[d];
-      }
-    }
+// Feature row of every lane (-1: none) and the mask of the lanes that have one.
+template <typename S, typename A>
+inline uint32_t feature_rows(const Lanes<S>& ln, const A& a, int64_t row[SBP]) {
+  uint32_t m = 0;
+  for (int p = 0; p < SBP; ++p) {
+    row[p] = ln.pix[p] < 0 ? -1 : a.pixel_slot ? a.pixel_slot[ln.pix[p]] : ln.pix[p];
+    m |= uint32_t(row[p] >= 0) << p;
   }
-  a.rgb[3 * pix] = acc[0];
-  a.rgb[3 * pix + 1] = acc[1];
-  a.rgb[3 * pix + 2] = acc[2];
-  a.dsum[pix] = acc[3];
-  a.alpha[pix] = acc[4];
-  if (DC > 0 && fo)
-    for (int d = 0; d < DC; ++d) fo[d] = facc[d];
+  return a.D > 0 ? m : 0;
 }
 
-// Calls fn(sub-block list, x0, y0) for the sub-blocks of tile t.
+// Forward of one sub-block from its rows: the base channels vectorised over the lanes,
+// the features as rank-1 updates f_l w_l[p] of the [16, D] accumulator `facc` over the
+// contributing lanes only (front to back per pixel: the sums of the torch backend).
+template <typename S, int DC>
+void forward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>& ln,
+                       const FwdArgs<S>& a, S* facc) {
+  const int D = DC > 0 ? DC : a.D;
+  S acc[NB][SBP] = {};
+  for (int r = 0; r < rw.n; ++r) {
+    const S* v = tl.base[rw.idx[r]];
+    const S* w = rw.w_row(r);
+    for (int c = 0; c < NB; ++c) {
+      const S vc = v[c];
+#pragma omp simd
+      for (int p = 0; p < SBP; ++p) acc[c][p] += w[p] * vc;
+    }
+  }
+  for (int p = 0; p < SBP; ++p) {
+    const int64_t pix = ln.pix[p];
+    if (pix < 0) continue;
+    a.rgb[3 * pix] = acc[0][p];
+    a.rgb[3 * pix + 1] = acc[1][p];
+    a.rgb[3 * pix + 2] = acc[2][p];
+    a.dsum[pix] = acc[3][p];
+    a.alpha[pix] = acc[4][p];
+  }
+  int64_t row[SBP];
+  const uint32_t fmask = feature_rows(ln, a, row);
+  if (!fmask) return;
+  std::fill(facc, facc + size_t(SBP) * D, S(0));
+  for (int r = 0; r < rw.n; ++r) {
+    const S* f = tl.feat[rw.idx[r]];
+    const S* w = rw.w_row(r);
+    for (uint32_t bits = rw.mask[r] & fmask; bits; bits &= bits - 1) {
+      const int p = __builtin_ctz(bits);
+      const S wp = w[p];
+      S* o = facc + size_t(p) * D;
+#pragma omp simd
+      for (int d = 0; d < D; ++d) o[d] += wp * f[d];
+    }
+  }
+  for (uint32_t bits = fmask; bits; bits &= bits - 1) {
+    const int p = __builtin_ctz(bits);
+    std::copy(facc + size_t(p) * D, facc + size_t(p + 1) * D, a.feat_out + row[p] * D);
+  }
+}
+
+// Calls fn(sub-block index, x0, y0) for the sub-blocks of tile t inside the image.
 template <typename F>
 inline void for_sub_blocks(int t, const Grid& gr, F&& fn) {
   const int tx = t % gr.tiles_x, ty = t / gr.tiles_x;
@@ -385,19 +429,17 @@ void forward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>& 
 #pragma omp parallel
   {
     TileLists<S> tl;
-    Contribs<S> cb;
+    Rows<S> rw;
+    std::vector<S> facc(size_t(SBP) * std::max(a.D, 1));
 #pragma omp for schedule(dynamic, 1)
     for (int t = 0; t < gr.tiles(); ++t) {
       const int n = offsets[t + 1] - offsets[t];
       tl.build(p, ranks.data() + offsets[t], n, a.order, a.base_vals, a.feat_vals, a.D,
                t % gr.tiles_x, t / gr.tiles_x);
       for_sub_blocks(t, gr, [&](int s, int x0, int y0) {
-        contributors(tl, tl.sub[s], x0, y0, gr, cb);
-        for (int q = 0; q < SBP; ++q) {
-          const int x = x0 + q % SB, y = y0 + q / SB;
-          if (x < gr.width && y < gr.height)
-            forward_pixel<S, DC>(tl, cb, q, int64_t(y) * gr.width + x, a);
-        }
+        const Lanes<S> ln(x0, y0, gr);
+        sub_block_rows(tl, tl.sub[s], ln, rw);
+        forward_sub_block<S, DC>(tl, rw, ln, a, facc.data());
       });
     }
   }
@@ -415,53 +457,112 @@ struct BwdArgs {
   int stride;       // NG + NB + D: one accumulator row
 };
 
-// Reverse traversal of pixel p's contributors, accumulating into `local` ([n, stride]).
+// Sum of the 16 lanes (a fixed pairwise order).
+template <typename S>
+inline S lane_sum(const S* v) {
+  S h[8];
+  for (int i = 0; i < 8; ++i) h[i] = v[i] + v[i + 8];
+  for (int i = 0; i < 4; ++i) h[i] += h[i + 4];
+  return (h[0] + h[2]) + (h[1] + h[3]);
+}
+
+// The output gradients of the sub-block's pixels, lane-major: the 5 base channels
+// gb[c][p] and, for the features, the rows gf[p] (null: none) and their transpose
+// gt[d][p] (0 where none).
+template <typename S>
+struct LaneGrads {
+  S gb[NB][SBP];
+  const S* gf[SBP];
+  uint32_t fmask = 0;
+  std::vector<S> gt;  // [D, 16]
+
+  void load(const Lanes<S>& ln, const BwdArgs<S>& a) {
+    for (int p = 0; p < SBP; ++p)
+      for (int c = 0; c < NB; ++c) gb[c][p] = ln.pix[p] < 0 ? S(0) : a.g_base[NB * ln.pix[p] + c];
+    int64_t row[SBP];
+    fmask = a.g_feat ? feature_rows(ln, a, row) : 0;
+    if (!fmask) return;
+    gt.assign(size_t(a.D) * SBP, S(0));
+    for (int p = 0; p < SBP; ++p) {
+      gf[p] = (fmask >> p) & 1 ? a.g_feat + row[p] * a.D : nullptr;
+      if (!gf[p]) continue;
+      for (int d = 0; d < a.D; ++d) gt[size_t(d) * SBP + p] = gf[p][d];
+    }
+  }
+};
+
+// Per lane, <dL/dfeature of the pixel, f> for the Gaussian's features f (D = DC or a.D).
 template <typename S, int DC>
-inline void backward_pixel(const TileLists<S>& tl, const Contribs<S>& cb, int p, S px, S py,
-                           int64_t pix, const BwdArgs<S>& a, S* local) {
+inline void feature_dots(const S* f, const S* gt, int D, S out[SBP]) {
+  constexpr int K = 4;  // independent partial sums (hides the FMA latency)
+  S part[K][SBP] = {};
+  int d = 0;
+  for (; d + K <= D; d += K)
+    for (int k = 0; k < K; ++k) {
+      const S fd = f[d + k];
+      const S* g = gt + size_t(d + k) * SBP;
+#pragma omp simd
+      for (int p = 0; p < SBP; ++p) part[k][p] += fd * g[p];
+    }
+  for (; d < D; ++d)
+#pragma omp simd
+    for (int p = 0; p < SBP; ++p) part[0][p] += f[d] * gt[size_t(d) * SBP + p];
+#pragma omp simd
+  for (int p = 0; p < SBP; ++p) out[p] = (part[0][p] + part[1][p]) + (part[2][p] + part[3][p]);
+}
+
+// Backward of one sub-block: its rows in reverse (back to front), vectorised over the
+// lanes, accumulating into `local` ([tile list length, stride]).
+template <typename S, int DC>
+void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>& ln,
+                        const LaneGrads<S>& lg, const BwdArgs<S>& a, S* local) {
   const int D = DC > 0 ? DC : a.D;
-  const int n = cb.count[p];
-  if (n == 0) return;
-  const int* ids = cb.idx.data() + size_t(p) * cb.cap;
-  const S* ws = cb.w.data() + size_t(p) * cb.cap;
-  const S* as = cb.alpha.data() + size_t(p) * cb.cap;
-  const S* gb = a.g_base + NB * pix;
-  const int64_t row = a.pixel_slot ? a.pixel_slot[pix] : pix;
-  const S* gf = (D > 0 && a.g_feat && row >= 0) ? a.g_feat + row * D : nullptr;
-  S suffix = 0;  // sum over later contributors of w_j <dL/dout, v_j>
-  for (int k = n - 1; k >= 0; --k) {
-    const int l = ids[k];
-    const S w = ws[k], al = as[k];
+  S suffix[SBP] = {};  // per pixel: sum over later contributors of w_j <dL/dout, v_j>
+  for (int r = rw.n - 1; r >= 0; --r) {
+    const int l = rw.idx[r];
+    const S* w = rw.w_row(r);
+    const S* al = rw.alpha_row(r);
+    const uint32_t take = rw.mask[r];
     const S* v = tl.base[l];
-    S* acc = local + int64_t(l) * a.stride;
-    S g = 0;
+    S g[SBP];
+    if (lg.fmask)
+      feature_dots<S, DC>(tl.feat[l], lg.gt.data(), D, g);
+    else
+      std::fill(g, g + SBP, S(0));
     for (int c = 0; c < NB; ++c) {
-      g += gb[c] * v[c];
-      acc[NG + c] += w * gb[c];
+      const S vc = v[c];
+#pragma omp simd
+      for (int p = 0; p < SBP; ++p) g[p] += lg.gb[c][p] * vc;
     }
-    if (gf) {
-      const S* f = tl.feat[l];
-      S* df = acc + NG + NB;
-      S gs = 0;
-#pragma omp simd reduction(+ : gs)
-      for (int d = 0; d < D; ++d) {
-        gs += gf[d] * f[d];
-        df[d] += w * gf[d];
-      }
-      g += gs;
-    }
-    const S wg = w * g;
-    // d L / d log(alpha); zero where the 0.99 clamp is active (as composite.py)
-    const S dla = al == S(ALPHA_MAX) ? S(0) : wg - al / (S(1) - al) * suffix;
-    suffix += wg;
     const Packed<S>& e = tl.g[l];
-    const S dx = px - e.mx, dy = py - e.my;
-    acc[0] += dla * (e.a * dx + e.b * dy);
-    acc[1] += dla * (e.b * dx + e.c * dy);
-    acc[2] += S(-0.5) * dla * dx * dx;
-    acc[3] -= dla * dx * dy;
-    acc[4] += S(-0.5) * dla * dy * dy;
-    acc[5] += dla;
+    S sums[NG + NB][SBP];
+#pragma omp simd
+    for (int p = 0; p < SBP; ++p) {
+      const S wg = w[p] * g[p];
+      // d L / d log(alpha); zero where the 0.99 clamp is active (as composite.py)
+      const bool use = ((take >> p) & 1) && al[p] != S(ALPHA_MAX);
+      const S dla = use ? wg - al[p] / (S(1) - al[p]) * suffix[p] : S(0);
+      suffix[p] += wg;
+      const S dx = ln.px[p] - e.mx, dy = ln.py[p] - e.my;
+      sums[0][p] = dla * (e.a * dx + e.b * dy);
+      sums[1][p] = dla * (e.b * dx + e.c * dy);
+      sums[2][p] = S(-0.5) * dla * dx * dx;
+      sums[3][p] = -dla * dx * dy;
+      sums[4][p] = S(-0.5) * dla * dy * dy;
+      sums[5][p] = dla;
+      for (int c = 0; c < NB; ++c) sums[NG + c][p] = w[p] * lg.gb[c][p];
+    }
+    S* acc = local + int64_t(l) * a.stride;
+    for (int j = 0; j < NG + NB; ++j) acc[j] += lane_sum(sums[j]);
+    if (!lg.fmask) continue;
+    S* df = acc + NG + NB;
+    for (uint32_t bits = take & lg.fmask; bits; bits &= bits - 1) {
+      const int p = __builtin_ctz(bits);
+      const S wp = w[p];
+      const S* gf = lg.gf[p];
+#pragma omp simd
+      for (int d = 0; d < D; ++d) df[d] += wp * gf[d];
+    }
   }
 }
 
@@ -476,7 +577,8 @@ void backward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>&
     std::vector<S>& buf = bufs[tid];
     buf.assign(m * a.stride, S(0));
     TileLists<S> tl;
-    Contribs<S> cb;
+    Rows<S> rw;
+    LaneGrads<S> lg;
     std::vector<S> local;
 #pragma omp for schedule(static, 1)  // deterministic for a given thread count
     for (int t = 0; t < gr.tiles(); ++t) {
@@ -487,13 +589,11 @@ void backward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>&
                t / gr.tiles_x);
       local.assign(int64_t(n) * a.stride, S(0));
       for_sub_blocks(t, gr, [&](int s, int x0, int y0) {
-        contributors(tl, tl.sub[s], x0, y0, gr, cb);
-        for (int q = 0; q < SBP; ++q) {
-          const int x = x0 + q % SB, y = y0 + q / SB;
-          if (x < gr.width && y < gr.height)
-            backward_pixel<S, DC>(tl, cb, q, S(x + 0.5), S(y + 0.5),
-                                  int64_t(y) * gr.width + x, a, local.data());
-        }
+        const Lanes<S> ln(x0, y0, gr);
+        sub_block_rows(tl, tl.sub[s], ln, rw);
+        if (rw.n == 0) return;
+        lg.load(ln, a);
+        backward_sub_block<S, DC>(tl, rw, ln, lg, a, local.data());
       });
       for (int l = 0; l < n; ++l) {
         const S* src = local.data() + int64_t(l) * a.stride;
