@@ -38,6 +38,10 @@ __all__ = ["CACHE_ENV", "cpp_status", "composite_cpp", "load_extension"]
 CACHE_ENV = "GSPLATLOC_CACHE_DIR"
 _SOURCES = ("rasterize_cpu.cpp",)
 _CFLAGS = ("-O3", "-march=native", "-fopenmp")
+if platform.machine().lower() in ("x86_64", "amd64"):
+    # the compositing loops run over 16 float lanes (one 4x4 pixel block): one AVX-512
+    # register where -march=native has it (GCC's default for such CPUs is 256-bit)
+    _CFLAGS += ("-mprefer-vector-width=512",)
 _LDFLAGS = ("-fopenmp",)
 
 _lock = threading.Lock()

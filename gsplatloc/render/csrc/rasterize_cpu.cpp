@@ -24,6 +24,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -126,10 +127,14 @@ void bin(const std::vector<Packed<S>>& p, const S* radii_s, const Grid& gr,
 }
 
 // The tile's Gaussians gathered, and per sub-block the local indices that can reach it.
+// Their base channels and features are copied into contiguous tile-local rows (`vals`,
+// [n, NB + D]): the compositing loops read them once per sub-block, and scattered rows
+// of the [N, D] input would miss the caches each time.
 template <typename S>
 struct TileLists {
   std::vector<Packed<S>> g;
   std::vector<const S*> base, feat;
+  std::vector<S> vals;
   std::vector<int> sub[NSB];
 
   void build(const std::vector<Packed<S>>& p, const int32_t* rk, int n, const int64_t* order,
@@ -137,14 +142,29 @@ struct TileLists {
     g.resize(n);
     base.resize(n);
     feat.resize(n);
+    const int row = NB + D;
+    vals.resize(size_t(n) * row);
     for (auto& s : sub) s.clear();
     constexpr int ns = TILE / SB;
+    constexpr int AHEAD = 8;  // the ranks are scattered: prefetch their rows
+    for (int l = 0; l < std::min(n, 2 * AHEAD); ++l) __builtin_prefetch(&order[rk[l]]);
     for (int l = 0; l < n; ++l) {
+      if (l + AHEAD < n) {
+        __builtin_prefetch(&p[rk[l + AHEAD]]);
+        __builtin_prefetch(&order[rk[l + 2 * AHEAD < n ? l + 2 * AHEAD : l + AHEAD]]);
+        const int64_t gn = order[rk[l + AHEAD]];
+        __builtin_prefetch(base_vals + NB * gn);
+        const char* f = reinterpret_cast<const char*>(feat_vals + int64_t(D) * gn);
+        for (size_t o = 0; o < D * sizeof(S); o += 64) __builtin_prefetch(f + o);
+      }
       const Packed<S>& e = p[rk[l]];
       const int64_t gi = order[rk[l]];
       g[l] = e;
-      base[l] = base_vals + NB * gi;
-      feat[l] = D > 0 ? feat_vals + int64_t(D) * gi : nullptr;
+      S* v = vals.data() + size_t(l) * row;
+      std::copy(base_vals + NB * gi, base_vals + NB * (gi + 1), v);
+      std::copy(feat_vals + int64_t(D) * gi, feat_vals + int64_t(D) * (gi + 1), v + NB);
+      base[l] = v;
+      feat[l] = D > 0 ? v + NB : nullptr;
       int sx0, sx1, sy0, sy1;  // sub-blocks meeting the culling box (tile-relative)
       cells_meeting(double(e.mx) - tx * TILE, e.ex, SB, ns, sx0, sx1);
       cells_meeting(double(e.my) - ty * TILE, e.ey, SB, ns, sy0, sy1);
@@ -365,6 +385,50 @@ inline uint32_t feature_rows(const Lanes<S>& ln, const A& a, int64_t row[SBP]) {
   return a.D > 0 ? m : 0;
 }
 
+// The features of the lanes in `fmask`: facc[p, :] = sum over rows of w[p] f (front to
+// back), as rank-1 updates over the contributing lanes only.
+template <typename S>
+void features_sparse(const TileLists<S>& tl, const Rows<S>& rw, uint32_t fmask, int D,
+                     S* facc) {
+  std::fill(facc, facc + size_t(SBP) * D, S(0));
+  for (int r = 0; r < rw.n; ++r) {
+    const S* f = tl.feat[rw.idx[r]];
+    const S* w = rw.w_row(r);
+    for (uint32_t bits = rw.mask[r] & fmask; bits; bits &= bits - 1) {
+      const int p = __builtin_ctz(bits);
+      const S wp = w[p];
+      S* o = facc + size_t(p) * D;
+#pragma omp simd
+      for (int d = 0; d < D; ++d) o[d] += wp * f[d];
+    }
+  }
+}
+
+// float, D = 64: the same sums per group of 4 lanes (one pixel row of the sub-block)
+// in 16 vector registers ([4 lanes, 64]), updated densely by every row that reaches
+// the group (w = 0 adds an exact 0: the sums are those of features_sparse).
+inline void features_f64(const TileLists<float>& tl, const Rows<float>& rw, uint32_t fmask,
+                         float* facc) {
+  constexpr int D = 64, V = D / 16;
+  for (int q = 0; q < SBP / 4; ++q) {
+    if (!((fmask >> (4 * q)) & 15)) continue;
+    vf16 acc[4][V] = {};
+    for (int r = 0; r < rw.n; ++r) {
+      if (!((rw.mask[r] >> (4 * q)) & 15)) continue;
+      const float* f = tl.feat[rw.idx[r]];
+      const float* w = rw.w_row(r) + 4 * q;
+      vf16 fv[V];
+      for (int k = 0; k < V; ++k) fv[k] = load16(f + 16 * k);
+      for (int j = 0; j < 4; ++j) {
+        const float wj = w[j];
+        for (int k = 0; k < V; ++k) acc[j][k] += wj * fv[k];
+      }
+    }
+    for (int j = 0; j < 4; ++j)
+      for (int k = 0; k < V; ++k) store16(facc + size_t(4 * q + j) * D + 16 * k, acc[j][k]);
+  }
+}
+
 // Forward of one sub-block from its rows: the base channels vectorised over the lanes,
 // the features as rank-1 updates f_l w_l[p] of the [16, D] accumulator `facc` over the
 // contributing lanes only (front to back per pixel: the sums of the torch backend).
@@ -394,18 +458,10 @@ void forward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>
   int64_t row[SBP];
   const uint32_t fmask = feature_rows(ln, a, row);
   if (!fmask) return;
-  std::fill(facc, facc + size_t(SBP) * D, S(0));
-  for (int r = 0; r < rw.n; ++r) {
-    const S* f = tl.feat[rw.idx[r]];
-    const S* w = rw.w_row(r);
-    for (uint32_t bits = rw.mask[r] & fmask; bits; bits &= bits - 1) {
-      const int p = __builtin_ctz(bits);
-      const S wp = w[p];
-      S* o = facc + size_t(p) * D;
-#pragma omp simd
-      for (int d = 0; d < D; ++d) o[d] += wp * f[d];
-    }
-  }
+  if constexpr (std::is_same<S, float>::value && DC == 64)
+    features_f64(tl, rw, fmask, facc);
+  else
+    features_sparse(tl, rw, fmask, D, facc);
   for (uint32_t bits = fmask; bits; bits &= bits - 1) {
     const int p = __builtin_ctz(bits);
     std::copy(facc + size_t(p) * D, facc + size_t(p + 1) * D, a.feat_out + row[p] * D);
@@ -467,7 +523,7 @@ inline S lane_sum(const S* v) {
 }
 
 // The output gradients of the sub-block's pixels, lane-major: the 5 base channels
-// gb[c][p] and, for the features, the rows gf[p] (null: none) and their transpose
+// gb[c][p] and, for the features, the rows gf[p] (zeros: none) and their transpose
 // gt[d][p] (0 where none).
 template <typename S>
 struct LaneGrads {
@@ -475,6 +531,7 @@ struct LaneGrads {
   const S* gf[SBP];
   uint32_t fmask = 0;
   std::vector<S> gt;  // [D, 16]
+  std::vector<S> zero;  // [D] zeros: gf of the lanes without a feature row
 
   void load(const Lanes<S>& ln, const BwdArgs<S>& a) {
     for (int p = 0; p < SBP; ++p)
@@ -483,9 +540,10 @@ struct LaneGrads {
     fmask = a.g_feat ? feature_rows(ln, a, row) : 0;
     if (!fmask) return;
     gt.assign(size_t(a.D) * SBP, S(0));
+    zero.assign(a.D, S(0));
     for (int p = 0; p < SBP; ++p) {
-      gf[p] = (fmask >> p) & 1 ? a.g_feat + row[p] * a.D : nullptr;
-      if (!gf[p]) continue;
+      gf[p] = (fmask >> p) & 1 ? a.g_feat + row[p] * a.D : zero.data();
+      if (!((fmask >> p) & 1)) continue;
       for (int d = 0; d < a.D; ++d) gt[size_t(d) * SBP + p] = gf[p][d];
     }
   }
@@ -509,6 +567,23 @@ inline void feature_dots(const S* f, const S* gt, int D, S out[SBP]) {
     for (int p = 0; p < SBP; ++p) part[0][p] += f[d] * gt[size_t(d) * SBP + p];
 #pragma omp simd
   for (int p = 0; p < SBP; ++p) out[p] = (part[0][p] + part[1][p]) + (part[2][p] + part[3][p]);
+}
+
+// float, D = 64: df += sum over the lanes of w[p] dL/dfeature(p), in registers, per
+// group of 4 lanes that the row reaches (lanes without a feature row read zeros).
+inline void feature_grads_f64(const LaneGrads<float>& lg, uint32_t take, const float* w,
+                              float* df) {
+  constexpr int V = 64 / 16;
+  vf16 acc[V] = {};
+  for (int q = 0; q < SBP / 4; ++q) {
+    if (!((take >> (4 * q)) & 15)) continue;
+    for (int j = 4 * q; j < 4 * q + 4; ++j) {
+      const float wj = w[j];
+      const float* g = lg.gf[j];
+      for (int k = 0; k < V; ++k) acc[k] += wj * load16(g + 16 * k);
+    }
+  }
+  for (int k = 0; k < V; ++k) store16(df + 16 * k, load16(df + 16 * k) + acc[k]);
 }
 
 // Backward of one sub-block: its rows in reverse (back to front), vectorised over the
@@ -556,12 +631,16 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
     for (int j = 0; j < NG + NB; ++j) acc[j] += lane_sum(sums[j]);
     if (!lg.fmask) continue;
     S* df = acc + NG + NB;
-    for (uint32_t bits = take & lg.fmask; bits; bits &= bits - 1) {
-      const int p = __builtin_ctz(bits);
-      const S wp = w[p];
-      const S* gf = lg.gf[p];
+    if constexpr (std::is_same<S, float>::value && DC == 64) {
+      feature_grads_f64(lg, take, w, df);
+    } else {
+      for (uint32_t bits = take & lg.fmask; bits; bits &= bits - 1) {
+        const int p = __builtin_ctz(bits);
+        const S wp = w[p];
+        const S* gf = lg.gf[p];
 #pragma omp simd
-      for (int d = 0; d < D; ++d) df[d] += wp * gf[d];
+        for (int d = 0; d < D; ++d) df[d] += wp * gf[d];
+      }
     }
   }
 }
@@ -596,6 +675,10 @@ void backward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>&
         backward_sub_block<S, DC>(tl, rw, ln, lg, a, local.data());
       });
       for (int l = 0; l < n; ++l) {
+        if (l + 4 < n) {  // scattered ranks: prefetch the destination row
+          const char* nx = reinterpret_cast<const char*>(buf.data() + int64_t(rk[l + 4]) * a.stride);
+          for (size_t o = 0; o < a.stride * sizeof(S); o += 64) __builtin_prefetch(nx + o, 1);
+        }
         const S* src = local.data() + int64_t(l) * a.stride;
         S* dst = buf.data() + int64_t(rk[l]) * a.stride;
 #pragma omp simd
