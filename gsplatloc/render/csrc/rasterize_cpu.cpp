@@ -522,9 +522,13 @@ inline S lane_sum(const S* v) {
   return (h[0] + h[2]) + (h[1] + h[3]);
 }
 
+// The backward's feature dot products run against all 16 lanes at once (transposed
+// gradients) unless only a few lanes have a feature row (a feature subset).
+inline bool dense_dots(uint32_t fmask) { return __builtin_popcount(fmask) > 4; }
+
 // The output gradients of the sub-block's pixels, lane-major: the 5 base channels
-// gb[c][p] and, for the features, the rows gf[p] (zeros: none) and their transpose
-// gt[d][p] (0 where none).
+// gb[c][p] and, for the features, the rows gf[p] (zeros: none) and, where dense_dots,
+// their transpose gt[d][p] (0 where none).
 template <typename S>
 struct LaneGrads {
   S gb[NB][SBP];
@@ -539,11 +543,12 @@ struct LaneGrads {
     int64_t row[SBP];
     fmask = a.g_feat ? feature_rows(ln, a, row) : 0;
     if (!fmask) return;
-    gt.assign(size_t(a.D) * SBP, S(0));
+    const bool dense = dense_dots(fmask);
+    if (dense) gt.assign(size_t(a.D) * SBP, S(0));
     zero.assign(a.D, S(0));
     for (int p = 0; p < SBP; ++p) {
       gf[p] = (fmask >> p) & 1 ? a.g_feat + row[p] * a.D : zero.data();
-      if (!((fmask >> p) & 1)) continue;
+      if (!dense || !((fmask >> p) & 1)) continue;
       for (int d = 0; d < a.D; ++d) gt[size_t(d) * SBP + p] = gf[p][d];
     }
   }
@@ -593,6 +598,7 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
                         const LaneGrads<S>& lg, const BwdArgs<S>& a, S* local) {
   const int D = DC > 0 ? DC : a.D;
   S suffix[SBP] = {};  // per pixel: sum over later contributors of w_j <dL/dout, v_j>
+  const bool dense = dense_dots(lg.fmask);
   for (int r = rw.n - 1; r >= 0; --r) {
     const int l = rw.idx[r];
     const S* w = rw.w_row(r);
@@ -600,10 +606,20 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
     const uint32_t take = rw.mask[r];
     const S* v = tl.base[l];
     S g[SBP];
-    if (lg.fmask)
+    if (dense) {
       feature_dots<S, DC>(tl.feat[l], lg.gt.data(), D, g);
-    else
+    } else {  // few feature lanes (a feature subset): per contributing lane
       std::fill(g, g + SBP, S(0));
+      const S* f = tl.feat[l];
+      for (uint32_t bits = take & lg.fmask; bits; bits &= bits - 1) {
+        const int p = __builtin_ctz(bits);
+        const S* gf = lg.gf[p];
+        S dot = 0;
+#pragma omp simd reduction(+ : dot)
+        for (int d = 0; d < D; ++d) dot += f[d] * gf[d];
+        g[p] = dot;
+      }
+    }
     for (int c = 0; c < NB; ++c) {
       const S vc = v[c];
 #pragma omp simd
