@@ -406,9 +406,10 @@ void features_sparse(const TileLists<S>& tl, const Rows<S>& rw, uint32_t fmask, 
 
 // float, D = 64: the same sums per group of 4 lanes (one pixel row of the sub-block)
 // in 16 vector registers ([4 lanes, 64]), updated densely by every row that reaches
-// the group (w = 0 adds an exact 0: the sums are those of features_sparse).
+// the group (w = 0 adds an exact 0: the sums are those of features_sparse), stored
+// straight into the output rows dst[p] (null: no feature row).
 inline void features_f64(const TileLists<float>& tl, const Rows<float>& rw, uint32_t fmask,
-                         float* facc) {
+                         float* const dst[SBP]) {
   constexpr int D = 64, V = D / 16;
   for (int q = 0; q < SBP / 4; ++q) {
     if (!((fmask >> (4 * q)) & 15)) continue;
@@ -424,8 +425,11 @@ inline void features_f64(const TileLists<float>& tl, const Rows<float>& rw, uint
         for (int k = 0; k < V; ++k) acc[j][k] += wj * fv[k];
       }
     }
-    for (int j = 0; j < 4; ++j)
-      for (int k = 0; k < V; ++k) store16(facc + size_t(4 * q + j) * D + 16 * k, acc[j][k]);
+    for (int j = 0; j < 4; ++j) {
+      float* o = dst[4 * q + j];
+      if (o)
+        for (int k = 0; k < V; ++k) store16(o + 16 * k, acc[j][k]);
+    }
   }
 }
 
@@ -458,10 +462,13 @@ void forward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>
   int64_t row[SBP];
   const uint32_t fmask = feature_rows(ln, a, row);
   if (!fmask) return;
-  if constexpr (std::is_same<S, float>::value && DC == 64)
-    features_f64(tl, rw, fmask, facc);
-  else
-    features_sparse(tl, rw, fmask, D, facc);
+  if constexpr (std::is_same<S, float>::value && DC == 64) {
+    float* dst[SBP];
+    for (int p = 0; p < SBP; ++p) dst[p] = (fmask >> p) & 1 ? a.feat_out + row[p] * D : nullptr;
+    features_f64(tl, rw, fmask, dst);
+    return;
+  }
+  features_sparse(tl, rw, fmask, D, facc);
   for (uint32_t bits = fmask; bits; bits &= bits - 1) {
     const int p = __builtin_ctz(bits);
     std::copy(facc + size_t(p) * D, facc + size_t(p + 1) * D, a.feat_out + row[p] * D);
