@@ -533,6 +533,45 @@ inline S lane_sum(const S* v) {
 // gradients) unless only a few lanes have a feature row (a feature subset).
 inline bool dense_dots(uint32_t fmask) { return __builtin_popcount(fmask) > 4; }
 
+// acc[j] += the sum of the 16 lanes of sums[j], j < NG + NB.
+template <typename S>
+inline void add_lane_sums(const S (&sums)[NG + NB][SBP], S* acc) {
+  for (int j = 0; j < NG + NB; ++j) acc[j] += lane_sum(sums[j]);
+}
+
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+// float: the 11 sums at once, by a transposing tree (16 vectors -> 8 -> 4 -> 2 -> 1,
+// each step adding the two halves of interleaved pairs): lane j of the result is the
+// sum of sums[j], for about 4 shuffles per sum instead of a reduction each.
+template <>
+inline void add_lane_sums<float>(const float (&sums)[NG + NB][SBP], float* acc) {
+  static_assert(NG + NB <= SBP, "one result lane per sum");
+  vf16 v[SBP];
+  for (int j = 0; j < SBP; ++j) v[j] = j < NG + NB ? load16(sums[j]) : vf16{};
+  vf16 t[8], u[4], w[2];
+  for (int i = 0; i < 8; ++i)  // t[i]: 8 partials of v[i], then 8 of v[i + 8]
+    t[i] = __builtin_shufflevector(v[i], v[i + 8], 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19,
+                                   20, 21, 22, 23) +
+           __builtin_shufflevector(v[i], v[i + 8], 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26,
+                                   27, 28, 29, 30, 31);
+  for (int i = 0; i < 4; ++i)  // u[i]: 4 partials each of v[i], v[i+4], v[i+8], v[i+12]
+    u[i] = __builtin_shufflevector(t[i], t[i + 4], 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11,
+                                   24, 25, 26, 27) +
+           __builtin_shufflevector(t[i], t[i + 4], 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14,
+                                   15, 28, 29, 30, 31);
+  for (int i = 0; i < 2; ++i)  // w[i]: 2 partials each of v[i], v[i+2], ..., v[i+14]
+    w[i] = __builtin_shufflevector(u[i], u[i + 2], 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25,
+                                   12, 13, 28, 29) +
+           __builtin_shufflevector(u[i], u[i + 2], 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27,
+                                   14, 15, 30, 31);
+  const vf16 x = __builtin_shufflevector(w[0], w[1], 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10,
+                                         26, 12, 28, 14, 30) +
+                 __builtin_shufflevector(w[0], w[1], 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11,
+                                         27, 13, 29, 15, 31);
+  for (int j = 0; j < NG + NB; ++j) acc[j] += x[j];
+}
+#endif
+
 // The output gradients of the sub-block's pixels, lane-major: the 5 base channels
 // gb[c][p] and, for the features, the rows gf[p] (zeros: none) and, where dense_dots,
 // their transpose gt[d][p] (0 where none).
@@ -651,7 +690,7 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
       for (int c = 0; c < NB; ++c) sums[NG + c][p] = w[p] * lg.gb[c][p];
     }
     S* acc = local + int64_t(l) * a.stride;
-    for (int j = 0; j < NG + NB; ++j) acc[j] += lane_sum(sums[j]);
+    add_lane_sums(sums, acc);
     if (!lg.fmask) continue;
     S* df = acc + NG + NB;
     if constexpr (std::is_same<S, float>::value && DC == 64) {
