@@ -572,6 +572,54 @@ inline void add_lane_sums<float>(const float (&sums)[NG + NB][SBP], float* acc) 
 }
 #endif
 
+// gt[d, p] = rows[p][d] for the 16 rows of length D.
+template <typename S>
+inline void transpose_rows(const S* const rows[SBP], int D, S* gt) {
+  for (int p = 0; p < SBP; ++p)
+    for (int d = 0; d < D; ++d) gt[size_t(d) * SBP + p] = rows[p][d];
+}
+
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+// float: 16x16 blocks transposed in registers (4 interleaving stages, as add_lane_sums).
+template <>
+inline void transpose_rows<float>(const float* const rows[SBP], int D, float* gt) {
+  int d0 = 0;
+  for (; d0 + 16 <= D; d0 += 16) {
+    vf16 v[SBP], t[SBP];
+    for (int p = 0; p < SBP; ++p) v[p] = load16(rows[p] + d0);
+    for (int i = 0; i < 8; ++i) {
+      t[i] = __builtin_shufflevector(v[i], v[i + 8], 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19,
+                                     20, 21, 22, 23);
+      t[i + 8] = __builtin_shufflevector(v[i], v[i + 8], 8, 9, 10, 11, 12, 13, 14, 15, 24,
+                                         25, 26, 27, 28, 29, 30, 31);
+    }
+    for (int b = 0; b < SBP; b += 8)
+      for (int i = b; i < b + 4; ++i) {
+        v[i] = __builtin_shufflevector(t[i], t[i + 4], 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10,
+                                       11, 24, 25, 26, 27);
+        v[i + 4] = __builtin_shufflevector(t[i], t[i + 4], 4, 5, 6, 7, 20, 21, 22, 23, 12,
+                                           13, 14, 15, 28, 29, 30, 31);
+      }
+    for (int b = 0; b < SBP; b += 4)
+      for (int i = b; i < b + 2; ++i) {
+        t[i] = __builtin_shufflevector(v[i], v[i + 2], 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24,
+                                       25, 12, 13, 28, 29);
+        t[i + 2] = __builtin_shufflevector(v[i], v[i + 2], 2, 3, 18, 19, 6, 7, 22, 23, 10, 11,
+                                           26, 27, 14, 15, 30, 31);
+      }
+    for (int i = 0; i < SBP; i += 2) {
+      v[i] = __builtin_shufflevector(t[i], t[i + 1], 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10,
+                                     26, 12, 28, 14, 30);
+      v[i + 1] = __builtin_shufflevector(t[i], t[i + 1], 1, 17, 3, 19, 5, 21, 7, 23, 9, 25,
+                                         11, 27, 13, 29, 15, 31);
+    }
+    for (int j = 0; j < SBP; ++j) store16(gt + size_t(d0 + j) * SBP, v[j]);
+  }
+  for (int p = 0; p < SBP; ++p)  // the remainder, D not a multiple of 16
+    for (int d = d0; d < D; ++d) gt[size_t(d) * SBP + p] = rows[p][d];
+}
+#endif
+
 // The output gradients of the sub-block's pixels, lane-major: the 5 base channels
 // gb[c][p] and, for the features, the rows gf[p] (zeros: none) and, where dense_dots,
 // their transpose gt[d][p] (0 where none).
@@ -590,13 +638,11 @@ struct LaneGrads {
     fmask = a.g_feat ? feature_rows(ln, a, row) : 0;
     if (!fmask) return;
     const bool dense = dense_dots(fmask);
-    if (dense) gt.assign(size_t(a.D) * SBP, S(0));
+    if (dense) gt.resize(size_t(a.D) * SBP);  // all written by transpose_rows
     zero.assign(a.D, S(0));
-    for (int p = 0; p < SBP; ++p) {
+    for (int p = 0; p < SBP; ++p)
       gf[p] = (fmask >> p) & 1 ? a.g_feat + row[p] * a.D : zero.data();
-      if (!dense || !((fmask >> p) & 1)) continue;
-      for (int d = 0; d < a.D; ++d) gt[size_t(d) * SBP + p] = gf[p][d];
-    }
+    if (dense) transpose_rows(gf, a.D, gt.data());
   }
 };
 
