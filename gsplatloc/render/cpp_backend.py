@@ -205,9 +205,8 @@ def composite_cpp(means2d: Tensor, conics: Tensor, opacities: Tensor, radii: Ten
         rgb [H,W,3], depth sum [H,W], alpha [H,W], features [H,W,D] | [P,D] | empty.
     """
     dtype = base_vals.dtype
-    with torch.no_grad():
-        idx = torch.nonzero(active).squeeze(1)
-        order = idx[torch.argsort(depths.detach()[idx], stable=True)].contiguous()
+    with torch.no_grad():  # the active Gaussians front to back (ties: by index)
+        order = _ext().depth_order(depths.detach().contiguous(), active.contiguous())
         radii_o = radii[order].to(dtype).contiguous()
     if mode == "none":
         feat_vals = feat_vals.new_zeros(feat_vals.shape[0], 0)

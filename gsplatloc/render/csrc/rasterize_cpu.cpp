@@ -941,6 +941,68 @@ std::vector<torch::Tensor> backward(const std::vector<torch::Tensor>& tensors, i
   return out;
 }
 
+// Order-preserving unsigned key of a float / double (-0 as +0: they compare equal).
+inline uint32_t sort_key(float x) {
+  x += 0.0f;
+  uint32_t b;
+  std::memcpy(&b, &x, sizeof(b));
+  return b & 0x80000000u ? ~b : b | 0x80000000u;
+}
+inline uint64_t sort_key(double x) {
+  x += 0.0;
+  uint64_t b;
+  std::memcpy(&b, &x, sizeof(b));
+  return b & (uint64_t(1) << 63) ? ~b : b | (uint64_t(1) << 63);
+}
+
+// The indices i with active[i], sorted by depths[i], ties by index: what
+// torch.argsort(stable=True) gives, by a stable LSD radix sort (11-bit digits).
+template <typename S>
+torch::Tensor depth_order_impl(const S* depths, const bool* active, int64_t n) {
+  using K = decltype(sort_key(S(0)));
+  std::vector<K> key, key2;
+  std::vector<int64_t> idx, idx2;
+  for (int64_t i = 0; i < n; ++i)
+    if (active[i]) {
+      key.push_back(sort_key(depths[i]));
+      idx.push_back(i);
+    }
+  const size_t m = idx.size();
+  key2.resize(m);
+  idx2.resize(m);
+  constexpr int BITS = 11, R = 1 << BITS;
+  for (int shift = 0; shift < int(8 * sizeof(K)); shift += BITS) {
+    std::vector<size_t> count(R + 1, 0);
+    for (size_t i = 0; i < m; ++i) count[((key[i] >> shift) & (R - 1)) + 1]++;
+    if (count[((key.empty() ? 0 : key[0]) >> shift & (R - 1)) + 1] == m) continue;  // one digit
+    for (int d = 0; d < R; ++d) count[d + 1] += count[d];
+    for (size_t i = 0; i < m; ++i) {
+      const size_t pos = count[(key[i] >> shift) & (R - 1)]++;
+      key2[pos] = key[i];
+      idx2[pos] = idx[i];
+    }
+    key.swap(key2);
+    idx.swap(idx2);
+  }
+  auto out = torch::empty({int64_t(m)}, torch::kLong);
+  std::copy(idx.begin(), idx.end(), out.data_ptr<int64_t>());
+  return out;
+}
+
+// Depth order of the active Gaussians (depths [N] float/double, active [N] bool).
+torch::Tensor depth_order(const torch::Tensor& depths, const torch::Tensor& active) {
+  check(active, "active", torch::kBool);
+  TORCH_CHECK(depths.dim() == 1 && active.dim() == 1 && depths.size(0) == active.size(0),
+              "depths and active must be [N]");
+  torch::Tensor res;
+  AT_DISPATCH_FLOATING_TYPES(depths.scalar_type(), "gsplatloc_depth_order", [&] {
+    check(depths, "depths", depths.scalar_type());
+    res = depth_order_impl<scalar_t>(depths.data_ptr<scalar_t>(), active.data_ptr<bool>(),
+                                     depths.size(0));
+  });
+  return res;
+}
+
 // Tile list lengths [tiles_y, tiles_x] (for tests and benchmarks).
 torch::Tensor tile_counts(const std::vector<torch::Tensor>& tensors, int64_t width,
                           int64_t height) {
@@ -962,5 +1024,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "composite forward (CPU)");
   m.def("backward", &backward, "composite backward (CPU)");
   m.def("tile_counts", &tile_counts, "tile list lengths");
+  m.def("depth_order", &depth_order, "active indices sorted by depth (stable)");
   m.def("num_threads", []() { return omp_get_max_threads(); });
 }
