@@ -9,6 +9,13 @@
 // SB x SB sub-block, when no pixel centre there lies in the bounding box of its ellipse
 // {alpha >= 1/255}; and exp() is skipped where q exceeds that ellipse's level.
 //
+// Data layout: a tile's listed Gaussians are gathered (TileLists: parameters, base and
+// feature rows copied contiguously); each 4x4 sub-block is one 16-lane vector (lane p =
+// pixel (p % 4, p / 4)); its contributions are dense rows, one per Gaussian that reaches
+// one of its pixels: lane mask, 16 weights w = alpha T, 16 alphas (Rows). The forward
+// sums w * values per lane; the backward scans the rows back to front, vectorised over
+// the lanes, with the pixels' feature gradients transposed to [D, 16] for the dots.
+//
 // Threads: OpenMP over tiles. The backward pass accumulates per tile into a tile-local
 // buffer, then into a per-thread buffer indexed by rank (position in the depth order),
 // reduced at the end in thread order: no atomics, and with tiles dealt round-robin
