@@ -38,6 +38,10 @@ __all__ = ["CACHE_ENV", "cpp_status", "composite_cpp", "load_extension"]
 CACHE_ENV = "GSPLATLOC_CACHE_DIR"
 _SOURCES = ("rasterize_cpu.cpp",)
 _CFLAGS = ("-O3", "-march=native", "-fopenmp")
+if platform.machine().lower() in ("x86_64", "amd64"):
+    # the compositing loops run over 16 float lanes (one 4x4 pixel block): one AVX-512
+    # register where -march=native has it (GCC's default for such CPUs is 256-bit)
+    _CFLAGS += ("-mprefer-vector-width=512",)
 _LDFLAGS = ("-fopenmp",)
 
 _lock = threading.Lock()
@@ -201,9 +205,8 @@ def composite_cpp(means2d: Tensor, conics: Tensor, opacities: Tensor, radii: Ten
         rgb [H,W,3], depth sum [H,W], alpha [H,W], features [H,W,D] | [P,D] | empty.
     """
     dtype = base_vals.dtype
-    with torch.no_grad():
-        idx = torch.nonzero(active).squeeze(1)
-        order = idx[torch.argsort(depths.detach()[idx], stable=True)].contiguous()
+    with torch.no_grad():  # the active Gaussians front to back (ties: by index)
+        order = _ext().depth_order(depths.detach().contiguous(), active.contiguous())
         radii_o = radii[order].to(dtype).contiguous()
     if mode == "none":
         feat_vals = feat_vals.new_zeros(feat_vals.shape[0], 0)

@@ -9,6 +9,13 @@
 // SB x SB sub-block, when no pixel centre there lies in the bounding box of its ellipse
 // {alpha >= 1/255}; and exp() is skipped where q exceeds that ellipse's level.
 //
+// Data layout: a tile's listed Gaussians are gathered (TileLists: parameters, base and
+// feature rows copied contiguously); each 4x4 sub-block is one 16-lane vector (lane p =
+// pixel (p % 4, p / 4)); its contributions are dense rows, one per Gaussian that reaches
+// one of its pixels: lane mask, 16 weights w = alpha T, 16 alphas (Rows). The forward
+// sums w * values per lane; the backward scans the rows back to front, vectorised over
+// the lanes, with the pixels' feature gradients transposed to [D, 16] for the dots.
+//
 // Threads: OpenMP over tiles. The backward pass accumulates per tile into a tile-local
 // buffer, then into a per-thread buffer indexed by rank (position in the depth order),
 // reduced at the end in thread order: no atomics, and with tiles dealt round-robin
@@ -16,11 +23,15 @@
 #include <torch/extension.h>
 
 #include <omp.h>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -123,10 +134,14 @@ void bin(const std::vector<Packed<S>>& p, const S* radii_s, const Grid& gr,
 }
 
 // The tile's Gaussians gathered, and per sub-block the local indices that can reach it.
+// Their base channels and features are copied into contiguous tile-local rows (`vals`,
+// [n, NB + D]): the compositing loops read them once per sub-block, and scattered rows
+// of the [N, D] input would miss the caches each time.
 template <typename S>
 struct TileLists {
   std::vector<Packed<S>> g;
   std::vector<const S*> base, feat;
+  std::vector<S> vals;
   std::vector<int> sub[NSB];
 
   void build(const std::vector<Packed<S>>& p, const int32_t* rk, int n, const int64_t* order,
@@ -134,14 +149,29 @@ struct TileLists {
     g.resize(n);
     base.resize(n);
     feat.resize(n);
+    const int row = NB + D;
+    vals.resize(size_t(n) * row);
     for (auto& s : sub) s.clear();
     constexpr int ns = TILE / SB;
+    constexpr int AHEAD = 8;  // the ranks are scattered: prefetch their rows
+    for (int l = 0; l < std::min(n, 2 * AHEAD); ++l) __builtin_prefetch(&order[rk[l]]);
     for (int l = 0; l < n; ++l) {
+      if (l + AHEAD < n) {
+        __builtin_prefetch(&p[rk[l + AHEAD]]);
+        __builtin_prefetch(&order[rk[l + 2 * AHEAD < n ? l + 2 * AHEAD : l + AHEAD]]);
+        const int64_t gn = order[rk[l + AHEAD]];
+        __builtin_prefetch(base_vals + NB * gn);
+        const char* f = reinterpret_cast<const char*>(feat_vals + int64_t(D) * gn);
+        for (size_t o = 0; o < D * sizeof(S); o += 64) __builtin_prefetch(f + o);
+      }
       const Packed<S>& e = p[rk[l]];
       const int64_t gi = order[rk[l]];
       g[l] = e;
-      base[l] = base_vals + NB * gi;
-      feat[l] = D > 0 ? feat_vals + int64_t(D) * gi : nullptr;
+      S* v = vals.data() + size_t(l) * row;
+      std::copy(base_vals + NB * gi, base_vals + NB * (gi + 1), v);
+      std::copy(feat_vals + int64_t(D) * gi, feat_vals + int64_t(D) * (gi + 1), v + NB);
+      base[l] = v;
+      feat[l] = D > 0 ? v + NB : nullptr;
       int sx0, sx1, sy0, sy1;  // sub-blocks meeting the culling box (tile-relative)
       cells_meeting(double(e.mx) - tx * TILE, e.ex, SB, ns, sx0, sx1);
       cells_meeting(double(e.my) - ty * TILE, e.ey, SB, ns, sy0, sy1);
@@ -172,52 +202,73 @@ inline float exp_neg(float x) {
 }
 inline double exp_neg(double x) { return std::exp(x); }
 
-constexpr int SBP = SB * SB;  // pixels per sub-block
+constexpr int SBP = SB * SB;  // pixels per sub-block (lanes of the vector loops)
+static_assert(SBP == 16, "the vector code holds one 4x4 sub-block in 16 lanes");
 
-// Contributors of the pixels of one sub-block, front to back: Gaussian (local index),
-// alpha (0.99 where clamped) and weight w = alpha T.
+// The 16 pixels of one sub-block, lane p = (x0 + p % SB, y0 + p / SB).
 template <typename S>
-struct Contribs {
-  std::vector<int> idx;  // [SBP, cap]
-  std::vector<S> alpha, w;
-  int cap = 0;
-  int count[SBP];
+struct Lanes {
+  S px[SBP], py[SBP];   // pixel centres
+  int64_t pix[SBP];     // flat pixel index, -1 outside the image
+  uint32_t valid = 0;   // bit p: lane p inside the image
 
-  void reserve(int n) {
-    if (n > cap) {
-      cap = n;
-      idx.resize(size_t(SBP) * cap);
-      alpha.resize(size_t(SBP) * cap);
-      w.resize(size_t(SBP) * cap);
+  Lanes(int x0, int y0, const Grid& gr) {
+    for (int p = 0; p < SBP; ++p) {
+      const int x = x0 + p % SB, y = y0 + p / SB;
+      px[p] = S(x + 0.5);
+      py[p] = S(y + 0.5);
+      const bool in = x < gr.width && y < gr.height;
+      pix[p] = in ? int64_t(y) * gr.width + x : -1;
+      valid |= uint32_t(in) << p;
     }
   }
 };
 
-// Evaluates the sub-block's Gaussians at its pixel centres, vectorised over the pixels.
+// The sub-block's contributions as dense rows, front to back: one row per listed
+// Gaussian that contributes to at least one of the 16 pixels, holding its tile-local
+// index, the bit mask of the pixels it contributes to, and per lane its weight
+// w = alpha T (0 where it does not contribute) and alpha (0.99 where clamped).
 template <typename S>
-void contributors(const TileLists<S>& tl, const std::vector<int>& lst, int x0, int y0,
-                  const Grid& gr, Contribs<S>& cb) {
-  S px[SBP], py[SBP], T[SBP], al[SBP], wt[SBP];
-  int live_n = 0;
+struct Rows {
+  std::vector<int> idx;
+  std::vector<uint32_t> mask;
+  std::vector<S> w, alpha;  // [cap, 16]
+  int n = 0, cap = 0;
+
+  void reserve(int m) {
+    if (m > cap) {
+      cap = m;
+      idx.resize(cap);
+      mask.resize(cap);
+      w.resize(size_t(cap) * SBP);
+      alpha.resize(size_t(cap) * SBP);
+    }
+    n = 0;
+  }
+  const S* w_row(int r) const { return w.data() + size_t(r) * SBP; }
+  const S* alpha_row(int r) const { return alpha.data() + size_t(r) * SBP; }
+};
+
+// Evaluates the sub-block's Gaussians (list `lst`, front to back) at its pixel centres,
+// vectorised over the 16 lanes, and fills `rw`; stops when every pixel has stopped.
+template <typename S>
+void sub_block_rows(const TileLists<S>& tl, const std::vector<int>& lst, const Lanes<S>& ln,
+                    Rows<S>& rw) {
+  S T[SBP], al[SBP], wt[SBP];
   bool live[SBP];
   for (int p = 0; p < SBP; ++p) {
-    const int x = x0 + p % SB, y = y0 + p / SB;
-    px[p] = S(x + 0.5);
-    py[p] = S(y + 0.5);
     T[p] = S(1);
-    live[p] = x < gr.width && y < gr.height;
-    live_n += live[p];
-    cb.count[p] = 0;
+    live[p] = (ln.valid >> p) & 1;
   }
-  cb.reserve(int(lst.size()));
-  const int cap = cb.cap;
+  rw.reserve(int(lst.size()));
+  int live_n = __builtin_popcount(ln.valid);
   for (int l : lst) {
     if (live_n == 0) break;
     const Packed<S>& e = tl.g[l];
-    int hits = 0, stops = 0;
-#pragma omp simd reduction(+ : hits, stops)
+    uint32_t take_bits = 0;
+    int stops = 0;
     for (int p = 0; p < SBP; ++p) {
-      const S dx = px[p] - e.mx, dy = py[p] - e.my;
+      const S dx = ln.px[p] - e.mx, dy = ln.py[p] - e.my;
       const S q = e.a * dx * dx + S(2) * e.b * dx * dy + e.c * dy * dy;
       S a = q <= e.qmax ? e.o * exp_neg(S(-0.5) * q) : S(0);
       a = std::min(a, S(ALPHA_MAX));
@@ -229,26 +280,22 @@ void contributors(const TileLists<S>& tl, const std::vector<int>& lst, int x0, i
       wt[p] = take ? a * T[p] : S(0);
       T[p] = take ? nT : T[p];
       live[p] = live[p] && !stop;
-      hits += take;
+      take_bits |= uint32_t(take) << p;
       stops += stop;
     }
     live_n -= stops;
-    if (hits == 0) continue;
-    for (int p = 0; p < SBP; ++p) {
-      if (wt[p] == S(0)) continue;
-      const int k = p * cap + cb.count[p]++;
-      cb.idx[k] = l;
-      cb.alpha[k] = al[p];
-      cb.w[k] = wt[p];
-    }
+    if (take_bits == 0) continue;
+    const int r = rw.n++;
+    rw.idx[r] = l;
+    rw.mask[r] = take_bits;
+    std::copy(wt, wt + SBP, rw.w.data() + size_t(r) * SBP);
+    std::copy(al, al + SBP, rw.alpha.data() + size_t(r) * SBP);
   }
 }
 
-// float: the same evaluation with explicit 16-lane vectors (GCC/Clang vector extensions;
-// AVX-512 or pairs of AVX2 registers under -march=native), one lane per pixel.
+// float: 16-lane vectors (GCC/Clang vector extensions), one lane per pixel.
 typedef float vf16 __attribute__((vector_size(64)));
 typedef int32_t vi16 __attribute__((vector_size(64)));
-static_assert(SBP == 16, "the vector path holds one 4x4 sub-block");
 
 inline vf16 exp_neg_v(vf16 x) {  // e^x for x <= 0, as exp_neg
   // e^-30 = 1e-13 is far below 1/255; a lower floor would produce denormals (slow)
@@ -268,22 +315,35 @@ inline vf16 exp_neg_v(vf16 x) {  // e^x for x <= 0, as exp_neg
   return y * reinterpret_cast<const vf16&>(bits);
 }
 
+inline vf16 load16(const float* p) {
+  vf16 v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+inline void store16(float* p, vf16 v) { std::memcpy(p, &v, sizeof(v)); }
+
+// Bit p set where lane p of the comparison result is true.
+inline uint32_t lane_bits(vi16 m) {
+#if defined(__AVX512F__)
+  return _mm512_movepi32_mask(reinterpret_cast<__m512i&>(m));
+#else
+  uint32_t b = 0;
+  for (int p = 0; p < SBP; ++p) b |= uint32_t(m[p] & 1) << p;
+  return b;
+#endif
+}
+
 template <>
-void contributors<float>(const TileLists<float>& tl, const std::vector<int>& lst, int x0,
-                         int y0, const Grid& gr, Contribs<float>& cb) {
-  vf16 px, py, T;
+void sub_block_rows<float>(const TileLists<float>& tl, const std::vector<int>& lst,
+                           const Lanes<float>& ln, Rows<float>& rw) {
+  const vf16 px = load16(ln.px), py = load16(ln.py);
+  vf16 T = vf16{} + 1.0f;
   vi16 live;
-  for (int p = 0; p < SBP; ++p) {
-    const int x = x0 + p % SB, y = y0 + p / SB;
-    px[p] = float(x + 0.5);
-    py[p] = float(y + 0.5);
-    T[p] = 1.0f;
-    live[p] = (x < gr.width && y < gr.height) ? -1 : 0;
-    cb.count[p] = 0;
-  }
-  cb.reserve(int(lst.size()));
-  const int cap = cb.cap;
+  for (int p = 0; p < SBP; ++p) live[p] = ((ln.valid >> p) & 1) ? -1 : 0;
+  uint32_t alive = ln.valid;
+  rw.reserve(int(lst.size()));
   for (int l : lst) {
+    if (!alive) break;
     const Packed<float>& e = tl.g[l];
     const vf16 dx = px - e.mx, dy = py - e.my;
     const vf16 q = e.a * dx * dx + (2.0f * e.b) * dx * dy + e.c * dy * dy;
@@ -294,23 +354,17 @@ void contributors<float>(const TileLists<float>& tl, const std::vector<int>& lst
     const vi16 use = live & (a >= float(ALPHA_MIN));
     const vi16 stop = use & (nT <= float(T_MIN));
     const vi16 take = use & ~stop;
+    live &= ~stop;
+    alive = lane_bits(live);
+    const uint32_t bits = lane_bits(take);
+    if (!bits) continue;
     const vf16 wt = take ? a * T : vf16{};
     T = take ? nT : T;
-    live &= ~stop;
-    unsigned bits = 0, alive = 0;
-    for (int p = 0; p < SBP; ++p) {
-      bits |= unsigned(take[p] & 1) << p;
-      alive |= unsigned(live[p] & 1) << p;
-    }
-    while (bits) {
-      const int p = __builtin_ctz(bits);
-      bits &= bits - 1;
-      const int k = p * cap + cb.count[p]++;
-      cb.idx[k] = l;
-      cb.alpha[k] = a[p];
-      cb.w[k] = wt[p];
-    }
-    if (!alive) break;
+    const int r = rw.n++;
+    rw.idx[r] = l;
+    rw.mask[r] = bits;
+    store16(rw.w.data() + size_t(r) * SBP, wt);
+    store16(rw.alpha.data() + size_t(r) * SBP, a);
   }
 }
 
@@ -327,48 +381,108 @@ struct FwdArgs {
   int D;
 };
 
-// Sums the contributions of pixel p of the sub-block; writes its outputs.
-template <typename S, int DC>
-inline void forward_pixel(const TileLists<S>& tl, const Contribs<S>& cb, int p, int64_t pix,
-                          const FwdArgs<S>& a) {
-  const int D = DC > 0 ? DC : a.D;
-  S acc[NB] = {0, 0, 0, 0, 0};
-  const int64_t row = a.pixel_slot ? a.pixel_slot[pix] : pix;
-  S* fo = (D > 0 && row >= 0) ? a.feat_out + row * D : nullptr;
-  S facc[DC > 0 ? DC : 1];
-  if (DC > 0)
-    for (int d = 0; d < DC; ++d) facc[d] = 0;
-  else if (fo)
-    std::fill(fo, fo + D, S(0));
-  const int n = cb.count[p];
-  const int* ids = cb.idx.data() + size_t(p) * cb.cap;
-  const S* ws = cb.w.data() + size_t(p) * cb.cap;
-  for (int k = 0; k < n; ++k) {
-    const int l = ids[k];
-    const S w = ws[k];
-    const S* v = tl.base[l];
-    for (int c = 0; c < NB; ++c) acc[c] += w * v[c];
-    if (fo) {
-      const S* f = tl.feat[l];
-      if (DC > 0) {
-#pragma omp simd
-        for (int d = 0; d < DC; ++d) facc[d] += w * f[d];
-      } else {
-#pragma omp simd
-        for (int d = 0; d < D; ++d) fo[d] += w * f[d];
-      }
-    }
+// Feature row of every lane (-1: none) and the mask of the lanes that have one.
+template <typename S, typename A>
+inline uint32_t feature_rows(const Lanes<S>& ln, const A& a, int64_t row[SBP]) {
+  uint32_t m = 0;
+  for (int p = 0; p < SBP; ++p) {
+    row[p] = ln.pix[p] < 0 ? -1 : a.pixel_slot ? a.pixel_slot[ln.pix[p]] : ln.pix[p];
+    m |= uint32_t(row[p] >= 0) << p;
   }
-  a.rgb[3 * pix] = acc[0];
-  a.rgb[3 * pix + 1] = acc[1];
-  a.rgb[3 * pix + 2] = acc[2];
-  a.dsum[pix] = acc[3];
-  a.alpha[pix] = acc[4];
-  if (DC > 0 && fo)
-    for (int d = 0; d < DC; ++d) fo[d] = facc[d];
+  return a.D > 0 ? m : 0;
 }
 
-// Calls fn(sub-block list, x0, y0) for the sub-blocks of tile t.
+// The features of the lanes in `fmask`: facc[p, :] = sum over rows of w[p] f (front to
+// back), as rank-1 updates over the contributing lanes only.
+template <typename S>
+void features_sparse(const TileLists<S>& tl, const Rows<S>& rw, uint32_t fmask, int D,
+                     S* facc) {
+  std::fill(facc, facc + size_t(SBP) * D, S(0));
+  for (int r = 0; r < rw.n; ++r) {
+    const S* f = tl.feat[rw.idx[r]];
+    const S* w = rw.w_row(r);
+    for (uint32_t bits = rw.mask[r] & fmask; bits; bits &= bits - 1) {
+      const int p = __builtin_ctz(bits);
+      const S wp = w[p];
+      S* o = facc + size_t(p) * D;
+#pragma omp simd
+      for (int d = 0; d < D; ++d) o[d] += wp * f[d];
+    }
+  }
+}
+
+// float, D = 64: the same sums per group of 4 lanes (one pixel row of the sub-block)
+// in 16 vector registers ([4 lanes, 64]), updated densely by every row that reaches
+// the group (w = 0 adds an exact 0: the sums are those of features_sparse), stored
+// straight into the output rows dst[p] (null: no feature row).
+inline void features_f64(const TileLists<float>& tl, const Rows<float>& rw, uint32_t fmask,
+                         float* const dst[SBP]) {
+  constexpr int D = 64, V = D / 16;
+  for (int q = 0; q < SBP / 4; ++q) {
+    if (!((fmask >> (4 * q)) & 15)) continue;
+    vf16 acc[4][V] = {};
+    for (int r = 0; r < rw.n; ++r) {
+      if (!((rw.mask[r] >> (4 * q)) & 15)) continue;
+      const float* f = tl.feat[rw.idx[r]];
+      const float* w = rw.w_row(r) + 4 * q;
+      vf16 fv[V];
+      for (int k = 0; k < V; ++k) fv[k] = load16(f + 16 * k);
+      for (int j = 0; j < 4; ++j) {
+        const float wj = w[j];
+        for (int k = 0; k < V; ++k) acc[j][k] += wj * fv[k];
+      }
+    }
+    for (int j = 0; j < 4; ++j) {
+      float* o = dst[4 * q + j];
+      if (o)
+        for (int k = 0; k < V; ++k) store16(o + 16 * k, acc[j][k]);
+    }
+  }
+}
+
+// Forward of one sub-block from its rows: the base channels vectorised over the lanes,
+// the features as rank-1 updates f_l w_l[p] of the [16, D] accumulator `facc` over the
+// contributing lanes only (front to back per pixel: the sums of the torch backend).
+template <typename S, int DC>
+void forward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>& ln,
+                       const FwdArgs<S>& a, S* facc) {
+  const int D = DC > 0 ? DC : a.D;
+  S acc[NB][SBP] = {};
+  for (int r = 0; r < rw.n; ++r) {
+    const S* v = tl.base[rw.idx[r]];
+    const S* w = rw.w_row(r);
+    for (int c = 0; c < NB; ++c) {
+      const S vc = v[c];
+#pragma omp simd
+      for (int p = 0; p < SBP; ++p) acc[c][p] += w[p] * vc;
+    }
+  }
+  for (int p = 0; p < SBP; ++p) {
+    const int64_t pix = ln.pix[p];
+    if (pix < 0) continue;
+    a.rgb[3 * pix] = acc[0][p];
+    a.rgb[3 * pix + 1] = acc[1][p];
+    a.rgb[3 * pix + 2] = acc[2][p];
+    a.dsum[pix] = acc[3][p];
+    a.alpha[pix] = acc[4][p];
+  }
+  int64_t row[SBP];
+  const uint32_t fmask = feature_rows(ln, a, row);
+  if (!fmask) return;
+  if constexpr (std::is_same<S, float>::value && DC == 64) {
+    float* dst[SBP];
+    for (int p = 0; p < SBP; ++p) dst[p] = (fmask >> p) & 1 ? a.feat_out + row[p] * D : nullptr;
+    features_f64(tl, rw, fmask, dst);
+    return;
+  }
+  features_sparse(tl, rw, fmask, D, facc);
+  for (uint32_t bits = fmask; bits; bits &= bits - 1) {
+    const int p = __builtin_ctz(bits);
+    std::copy(facc + size_t(p) * D, facc + size_t(p + 1) * D, a.feat_out + row[p] * D);
+  }
+}
+
+// Calls fn(sub-block index, x0, y0) for the sub-blocks of tile t inside the image.
 template <typename F>
 inline void for_sub_blocks(int t, const Grid& gr, F&& fn) {
   const int tx = t % gr.tiles_x, ty = t / gr.tiles_x;
@@ -385,19 +499,17 @@ void forward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>& 
 #pragma omp parallel
   {
     TileLists<S> tl;
-    Contribs<S> cb;
+    Rows<S> rw;
+    std::vector<S> facc(size_t(SBP) * std::max(a.D, 1));
 #pragma omp for schedule(dynamic, 1)
     for (int t = 0; t < gr.tiles(); ++t) {
       const int n = offsets[t + 1] - offsets[t];
       tl.build(p, ranks.data() + offsets[t], n, a.order, a.base_vals, a.feat_vals, a.D,
                t % gr.tiles_x, t / gr.tiles_x);
       for_sub_blocks(t, gr, [&](int s, int x0, int y0) {
-        contributors(tl, tl.sub[s], x0, y0, gr, cb);
-        for (int q = 0; q < SBP; ++q) {
-          const int x = x0 + q % SB, y = y0 + q / SB;
-          if (x < gr.width && y < gr.height)
-            forward_pixel<S, DC>(tl, cb, q, int64_t(y) * gr.width + x, a);
-        }
+        const Lanes<S> ln(x0, y0, gr);
+        sub_block_rows(tl, tl.sub[s], ln, rw);
+        forward_sub_block<S, DC>(tl, rw, ln, a, facc.data());
       });
     }
   }
@@ -415,53 +527,236 @@ struct BwdArgs {
   int stride;       // NG + NB + D: one accumulator row
 };
 
-// Reverse traversal of pixel p's contributors, accumulating into `local` ([n, stride]).
-template <typename S, int DC>
-inline void backward_pixel(const TileLists<S>& tl, const Contribs<S>& cb, int p, S px, S py,
-                           int64_t pix, const BwdArgs<S>& a, S* local) {
-  const int D = DC > 0 ? DC : a.D;
-  const int n = cb.count[p];
-  if (n == 0) return;
-  const int* ids = cb.idx.data() + size_t(p) * cb.cap;
-  const S* ws = cb.w.data() + size_t(p) * cb.cap;
-  const S* as = cb.alpha.data() + size_t(p) * cb.cap;
-  const S* gb = a.g_base + NB * pix;
-  const int64_t row = a.pixel_slot ? a.pixel_slot[pix] : pix;
-  const S* gf = (D > 0 && a.g_feat && row >= 0) ? a.g_feat + row * D : nullptr;
-  S suffix = 0;  // sum over later contributors of w_j <dL/dout, v_j>
-  for (int k = n - 1; k >= 0; --k) {
-    const int l = ids[k];
-    const S w = ws[k], al = as[k];
-    const S* v = tl.base[l];
-    S* acc = local + int64_t(l) * a.stride;
-    S g = 0;
-    for (int c = 0; c < NB; ++c) {
-      g += gb[c] * v[c];
-      acc[NG + c] += w * gb[c];
+// Sum of the 16 lanes (a fixed pairwise order).
+template <typename S>
+inline S lane_sum(const S* v) {
+  S h[8];
+  for (int i = 0; i < 8; ++i) h[i] = v[i] + v[i + 8];
+  for (int i = 0; i < 4; ++i) h[i] += h[i + 4];
+  return (h[0] + h[2]) + (h[1] + h[3]);
+}
+
+// The backward's feature dot products run against all 16 lanes at once (transposed
+// gradients) unless only a few lanes have a feature row (a feature subset).
+inline bool dense_dots(uint32_t fmask) { return __builtin_popcount(fmask) > 4; }
+
+// acc[j] += the sum of the 16 lanes of sums[j], j < NG + NB.
+template <typename S>
+inline void add_lane_sums(const S (&sums)[NG + NB][SBP], S* acc) {
+  for (int j = 0; j < NG + NB; ++j) acc[j] += lane_sum(sums[j]);
+}
+
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+// float: the 11 sums at once, by a transposing tree (16 vectors -> 8 -> 4 -> 2 -> 1,
+// each step adding the two halves of interleaved pairs): lane j of the result is the
+// sum of sums[j], for about 4 shuffles per sum instead of a reduction each.
+template <>
+inline void add_lane_sums<float>(const float (&sums)[NG + NB][SBP], float* acc) {
+  static_assert(NG + NB <= SBP, "one result lane per sum");
+  vf16 v[SBP];
+  for (int j = 0; j < SBP; ++j) v[j] = j < NG + NB ? load16(sums[j]) : vf16{};
+  vf16 t[8], u[4], w[2];
+  for (int i = 0; i < 8; ++i)  // t[i]: 8 partials of v[i], then 8 of v[i + 8]
+    t[i] = __builtin_shufflevector(v[i], v[i + 8], 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19,
+                                   20, 21, 22, 23) +
+           __builtin_shufflevector(v[i], v[i + 8], 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26,
+                                   27, 28, 29, 30, 31);
+  for (int i = 0; i < 4; ++i)  // u[i]: 4 partials each of v[i], v[i+4], v[i+8], v[i+12]
+    u[i] = __builtin_shufflevector(t[i], t[i + 4], 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11,
+                                   24, 25, 26, 27) +
+           __builtin_shufflevector(t[i], t[i + 4], 4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14,
+                                   15, 28, 29, 30, 31);
+  for (int i = 0; i < 2; ++i)  // w[i]: 2 partials each of v[i], v[i+2], ..., v[i+14]
+    w[i] = __builtin_shufflevector(u[i], u[i + 2], 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25,
+                                   12, 13, 28, 29) +
+           __builtin_shufflevector(u[i], u[i + 2], 2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27,
+                                   14, 15, 30, 31);
+  const vf16 x = __builtin_shufflevector(w[0], w[1], 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10,
+                                         26, 12, 28, 14, 30) +
+                 __builtin_shufflevector(w[0], w[1], 1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11,
+                                         27, 13, 29, 15, 31);
+  for (int j = 0; j < NG + NB; ++j) acc[j] += x[j];
+}
+#endif
+
+// gt[d, p] = rows[p][d] for the 16 rows of length D.
+template <typename S>
+inline void transpose_rows(const S* const rows[SBP], int D, S* gt) {
+  for (int p = 0; p < SBP; ++p)
+    for (int d = 0; d < D; ++d) gt[size_t(d) * SBP + p] = rows[p][d];
+}
+
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+// float: 16x16 blocks transposed in registers (4 interleaving stages, as add_lane_sums).
+template <>
+inline void transpose_rows<float>(const float* const rows[SBP], int D, float* gt) {
+  int d0 = 0;
+  for (; d0 + 16 <= D; d0 += 16) {
+    vf16 v[SBP], t[SBP];
+    for (int p = 0; p < SBP; ++p) v[p] = load16(rows[p] + d0);
+    for (int i = 0; i < 8; ++i) {
+      t[i] = __builtin_shufflevector(v[i], v[i + 8], 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19,
+                                     20, 21, 22, 23);
+      t[i + 8] = __builtin_shufflevector(v[i], v[i + 8], 8, 9, 10, 11, 12, 13, 14, 15, 24,
+                                         25, 26, 27, 28, 29, 30, 31);
     }
-    if (gf) {
-      const S* f = tl.feat[l];
-      S* df = acc + NG + NB;
-      S gs = 0;
-#pragma omp simd reduction(+ : gs)
-      for (int d = 0; d < D; ++d) {
-        gs += gf[d] * f[d];
-        df[d] += w * gf[d];
+    for (int b = 0; b < SBP; b += 8)
+      for (int i = b; i < b + 4; ++i) {
+        v[i] = __builtin_shufflevector(t[i], t[i + 4], 0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10,
+                                       11, 24, 25, 26, 27);
+        v[i + 4] = __builtin_shufflevector(t[i], t[i + 4], 4, 5, 6, 7, 20, 21, 22, 23, 12,
+                                           13, 14, 15, 28, 29, 30, 31);
       }
-      g += gs;
+    for (int b = 0; b < SBP; b += 4)
+      for (int i = b; i < b + 2; ++i) {
+        t[i] = __builtin_shufflevector(v[i], v[i + 2], 0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24,
+                                       25, 12, 13, 28, 29);
+        t[i + 2] = __builtin_shufflevector(v[i], v[i + 2], 2, 3, 18, 19, 6, 7, 22, 23, 10, 11,
+                                           26, 27, 14, 15, 30, 31);
+      }
+    for (int i = 0; i < SBP; i += 2) {
+      v[i] = __builtin_shufflevector(t[i], t[i + 1], 0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10,
+                                     26, 12, 28, 14, 30);
+      v[i + 1] = __builtin_shufflevector(t[i], t[i + 1], 1, 17, 3, 19, 5, 21, 7, 23, 9, 25,
+                                         11, 27, 13, 29, 15, 31);
     }
-    const S wg = w * g;
-    // d L / d log(alpha); zero where the 0.99 clamp is active (as composite.py)
-    const S dla = al == S(ALPHA_MAX) ? S(0) : wg - al / (S(1) - al) * suffix;
-    suffix += wg;
+    for (int j = 0; j < SBP; ++j) store16(gt + size_t(d0 + j) * SBP, v[j]);
+  }
+  for (int p = 0; p < SBP; ++p)  // the remainder, D not a multiple of 16
+    for (int d = d0; d < D; ++d) gt[size_t(d) * SBP + p] = rows[p][d];
+}
+#endif
+
+// The output gradients of the sub-block's pixels, lane-major: the 5 base channels
+// gb[c][p] and, for the features, the rows gf[p] (zeros: none) and, where dense_dots,
+// their transpose gt[d][p] (0 where none).
+template <typename S>
+struct LaneGrads {
+  S gb[NB][SBP];
+  const S* gf[SBP];
+  uint32_t fmask = 0;
+  std::vector<S> gt;  // [D, 16]
+  std::vector<S> zero;  // [D] zeros: gf of the lanes without a feature row
+
+  void load(const Lanes<S>& ln, const BwdArgs<S>& a) {
+    for (int p = 0; p < SBP; ++p)
+      for (int c = 0; c < NB; ++c) gb[c][p] = ln.pix[p] < 0 ? S(0) : a.g_base[NB * ln.pix[p] + c];
+    int64_t row[SBP];
+    fmask = a.g_feat ? feature_rows(ln, a, row) : 0;
+    if (!fmask) return;
+    const bool dense = dense_dots(fmask);
+    if (dense) gt.resize(size_t(a.D) * SBP);  // all written by transpose_rows
+    zero.assign(a.D, S(0));
+    for (int p = 0; p < SBP; ++p)
+      gf[p] = (fmask >> p) & 1 ? a.g_feat + row[p] * a.D : zero.data();
+    if (dense) transpose_rows(gf, a.D, gt.data());
+  }
+};
+
+// Per lane, <dL/dfeature of the pixel, f> for the Gaussian's features f (D = DC or a.D).
+template <typename S, int DC>
+inline void feature_dots(const S* f, const S* gt, int D, S out[SBP]) {
+  constexpr int K = 4;  // independent partial sums (hides the FMA latency)
+  S part[K][SBP] = {};
+  int d = 0;
+  for (; d + K <= D; d += K)
+    for (int k = 0; k < K; ++k) {
+      const S fd = f[d + k];
+      const S* g = gt + size_t(d + k) * SBP;
+#pragma omp simd
+      for (int p = 0; p < SBP; ++p) part[k][p] += fd * g[p];
+    }
+  for (; d < D; ++d)
+#pragma omp simd
+    for (int p = 0; p < SBP; ++p) part[0][p] += f[d] * gt[size_t(d) * SBP + p];
+#pragma omp simd
+  for (int p = 0; p < SBP; ++p) out[p] = (part[0][p] + part[1][p]) + (part[2][p] + part[3][p]);
+}
+
+// float, D = 64: df += sum over the lanes of w[p] dL/dfeature(p), in registers, per
+// group of 4 lanes that the row reaches (lanes without a feature row read zeros).
+inline void feature_grads_f64(const LaneGrads<float>& lg, uint32_t take, const float* w,
+                              float* df) {
+  constexpr int V = 64 / 16;
+  vf16 acc[V] = {};
+  for (int q = 0; q < SBP / 4; ++q) {
+    if (!((take >> (4 * q)) & 15)) continue;
+    for (int j = 4 * q; j < 4 * q + 4; ++j) {
+      const float wj = w[j];
+      const float* g = lg.gf[j];
+      for (int k = 0; k < V; ++k) acc[k] += wj * load16(g + 16 * k);
+    }
+  }
+  for (int k = 0; k < V; ++k) store16(df + 16 * k, load16(df + 16 * k) + acc[k]);
+}
+
+// Backward of one sub-block: its rows in reverse (back to front), vectorised over the
+// lanes, accumulating into `local` ([tile list length, stride]).
+template <typename S, int DC>
+void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>& ln,
+                        const LaneGrads<S>& lg, const BwdArgs<S>& a, S* local) {
+  const int D = DC > 0 ? DC : a.D;
+  S suffix[SBP] = {};  // per pixel: sum over later contributors of w_j <dL/dout, v_j>
+  const bool dense = dense_dots(lg.fmask);
+  for (int r = rw.n - 1; r >= 0; --r) {
+    const int l = rw.idx[r];
+    const S* w = rw.w_row(r);
+    const S* al = rw.alpha_row(r);
+    const uint32_t take = rw.mask[r];
+    const S* v = tl.base[l];
+    S g[SBP];
+    if (dense) {
+      feature_dots<S, DC>(tl.feat[l], lg.gt.data(), D, g);
+    } else {  // few feature lanes (a feature subset): per contributing lane
+      std::fill(g, g + SBP, S(0));
+      const S* f = tl.feat[l];
+      for (uint32_t bits = take & lg.fmask; bits; bits &= bits - 1) {
+        const int p = __builtin_ctz(bits);
+        const S* gf = lg.gf[p];
+        S dot = 0;
+#pragma omp simd reduction(+ : dot)
+        for (int d = 0; d < D; ++d) dot += f[d] * gf[d];
+        g[p] = dot;
+      }
+    }
+    for (int c = 0; c < NB; ++c) {
+      const S vc = v[c];
+#pragma omp simd
+      for (int p = 0; p < SBP; ++p) g[p] += lg.gb[c][p] * vc;
+    }
     const Packed<S>& e = tl.g[l];
-    const S dx = px - e.mx, dy = py - e.my;
-    acc[0] += dla * (e.a * dx + e.b * dy);
-    acc[1] += dla * (e.b * dx + e.c * dy);
-    acc[2] += S(-0.5) * dla * dx * dx;
-    acc[3] -= dla * dx * dy;
-    acc[4] += S(-0.5) * dla * dy * dy;
-    acc[5] += dla;
+    S sums[NG + NB][SBP];
+#pragma omp simd
+    for (int p = 0; p < SBP; ++p) {
+      const S wg = w[p] * g[p];
+      // d L / d log(alpha); zero where the 0.99 clamp is active (as composite.py)
+      const bool use = ((take >> p) & 1) && al[p] != S(ALPHA_MAX);
+      const S dla = use ? wg - al[p] / (S(1) - al[p]) * suffix[p] : S(0);
+      suffix[p] += wg;
+      const S dx = ln.px[p] - e.mx, dy = ln.py[p] - e.my;
+      sums[0][p] = dla * (e.a * dx + e.b * dy);
+      sums[1][p] = dla * (e.b * dx + e.c * dy);
+      sums[2][p] = S(-0.5) * dla * dx * dx;
+      sums[3][p] = -dla * dx * dy;
+      sums[4][p] = S(-0.5) * dla * dy * dy;
+      sums[5][p] = dla;
+      for (int c = 0; c < NB; ++c) sums[NG + c][p] = w[p] * lg.gb[c][p];
+    }
+    S* acc = local + int64_t(l) * a.stride;
+    add_lane_sums(sums, acc);
+    if (!lg.fmask) continue;
+    S* df = acc + NG + NB;
+    if constexpr (std::is_same<S, float>::value && DC == 64) {
+      feature_grads_f64(lg, take, w, df);
+    } else {
+      for (uint32_t bits = take & lg.fmask; bits; bits &= bits - 1) {
+        const int p = __builtin_ctz(bits);
+        const S wp = w[p];
+        const S* gf = lg.gf[p];
+#pragma omp simd
+        for (int d = 0; d < D; ++d) df[d] += wp * gf[d];
+      }
+    }
   }
 }
 
@@ -476,7 +771,8 @@ void backward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>&
     std::vector<S>& buf = bufs[tid];
     buf.assign(m * a.stride, S(0));
     TileLists<S> tl;
-    Contribs<S> cb;
+    Rows<S> rw;
+    LaneGrads<S> lg;
     std::vector<S> local;
 #pragma omp for schedule(static, 1)  // deterministic for a given thread count
     for (int t = 0; t < gr.tiles(); ++t) {
@@ -487,15 +783,17 @@ void backward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>&
                t / gr.tiles_x);
       local.assign(int64_t(n) * a.stride, S(0));
       for_sub_blocks(t, gr, [&](int s, int x0, int y0) {
-        contributors(tl, tl.sub[s], x0, y0, gr, cb);
-        for (int q = 0; q < SBP; ++q) {
-          const int x = x0 + q % SB, y = y0 + q / SB;
-          if (x < gr.width && y < gr.height)
-            backward_pixel<S, DC>(tl, cb, q, S(x + 0.5), S(y + 0.5),
-                                  int64_t(y) * gr.width + x, a, local.data());
-        }
+        const Lanes<S> ln(x0, y0, gr);
+        sub_block_rows(tl, tl.sub[s], ln, rw);
+        if (rw.n == 0) return;
+        lg.load(ln, a);
+        backward_sub_block<S, DC>(tl, rw, ln, lg, a, local.data());
       });
       for (int l = 0; l < n; ++l) {
+        if (l + 4 < n) {  // scattered ranks: prefetch the destination row
+          const char* nx = reinterpret_cast<const char*>(buf.data() + int64_t(rk[l + 4]) * a.stride);
+          for (size_t o = 0; o < a.stride * sizeof(S); o += 64) __builtin_prefetch(nx + o, 1);
+        }
         const S* src = local.data() + int64_t(l) * a.stride;
         S* dst = buf.data() + int64_t(rk[l]) * a.stride;
 #pragma omp simd
@@ -650,6 +948,68 @@ std::vector<torch::Tensor> backward(const std::vector<torch::Tensor>& tensors, i
   return out;
 }
 
+// Order-preserving unsigned key of a float / double (-0 as +0: they compare equal).
+inline uint32_t sort_key(float x) {
+  x += 0.0f;
+  uint32_t b;
+  std::memcpy(&b, &x, sizeof(b));
+  return b & 0x80000000u ? ~b : b | 0x80000000u;
+}
+inline uint64_t sort_key(double x) {
+  x += 0.0;
+  uint64_t b;
+  std::memcpy(&b, &x, sizeof(b));
+  return b & (uint64_t(1) << 63) ? ~b : b | (uint64_t(1) << 63);
+}
+
+// The indices i with active[i], sorted by depths[i], ties by index: what
+// torch.argsort(stable=True) gives, by a stable LSD radix sort (11-bit digits).
+template <typename S>
+torch::Tensor depth_order_impl(const S* depths, const bool* active, int64_t n) {
+  using K = decltype(sort_key(S(0)));
+  std::vector<K> key, key2;
+  std::vector<int64_t> idx, idx2;
+  for (int64_t i = 0; i < n; ++i)
+    if (active[i]) {
+      key.push_back(sort_key(depths[i]));
+      idx.push_back(i);
+    }
+  const size_t m = idx.size();
+  key2.resize(m);
+  idx2.resize(m);
+  constexpr int BITS = 11, R = 1 << BITS;
+  for (int shift = 0; shift < int(8 * sizeof(K)); shift += BITS) {
+    std::vector<size_t> count(R + 1, 0);
+    for (size_t i = 0; i < m; ++i) count[((key[i] >> shift) & (R - 1)) + 1]++;
+    if (count[((key.empty() ? 0 : key[0]) >> shift & (R - 1)) + 1] == m) continue;  // one digit
+    for (int d = 0; d < R; ++d) count[d + 1] += count[d];
+    for (size_t i = 0; i < m; ++i) {
+      const size_t pos = count[(key[i] >> shift) & (R - 1)]++;
+      key2[pos] = key[i];
+      idx2[pos] = idx[i];
+    }
+    key.swap(key2);
+    idx.swap(idx2);
+  }
+  auto out = torch::empty({int64_t(m)}, torch::kLong);
+  std::copy(idx.begin(), idx.end(), out.data_ptr<int64_t>());
+  return out;
+}
+
+// Depth order of the active Gaussians (depths [N] float/double, active [N] bool).
+torch::Tensor depth_order(const torch::Tensor& depths, const torch::Tensor& active) {
+  check(active, "active", torch::kBool);
+  TORCH_CHECK(depths.dim() == 1 && active.dim() == 1 && depths.size(0) == active.size(0),
+              "depths and active must be [N]");
+  torch::Tensor res;
+  AT_DISPATCH_FLOATING_TYPES(depths.scalar_type(), "gsplatloc_depth_order", [&] {
+    check(depths, "depths", depths.scalar_type());
+    res = depth_order_impl<scalar_t>(depths.data_ptr<scalar_t>(), active.data_ptr<bool>(),
+                                     depths.size(0));
+  });
+  return res;
+}
+
 // Tile list lengths [tiles_y, tiles_x] (for tests and benchmarks).
 torch::Tensor tile_counts(const std::vector<torch::Tensor>& tensors, int64_t width,
                           int64_t height) {
@@ -671,5 +1031,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "composite forward (CPU)");
   m.def("backward", &backward, "composite backward (CPU)");
   m.def("tile_counts", &tile_counts, "tile list lengths");
+  m.def("depth_order", &depth_order, "active indices sorted by depth (stable)");
   m.def("num_threads", []() { return omp_get_max_threads(); });
 }
