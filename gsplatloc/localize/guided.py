@@ -78,7 +78,7 @@ def guided_matches(kp_uv: np.ndarray, kp_desc: torch.Tensor, pt_uv: np.ndarray, 
         s2 = sim[rows, order[:, 1]]
         keep &= (s2 <= -2.0) | ((1.0 - s1) < ratio * (1.0 - s2))
     q = np.nonzero(keep)[0]
-    q, j, s = q, j1[q], s1[q]
+    j, s = j1[q], s1[q]
     # one-to-one: the most similar keypoint keeps a point claimed several times
     best_first = np.lexsort((-s, j))
     first = np.ones(len(q), bool)

@@ -11,6 +11,7 @@ A ``prior`` pose skips the coarse stage (tracking, or refining another method's 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -384,6 +385,16 @@ class Localizer:
             return self.fine_landmarks(kp, R, t, K, width, height, timer, diag, image)
         return self.fine_features(kp, R, t, K, width, height, timer, diag, image)
 
+    @functools.cached_property
+    def _fine_targets(self) -> tuple[np.ndarray, torch.Tensor]:
+        """World points [M,3] (float64) and unit descriptors [M,D] (CPU) of the landmarks
+        Fine matches (``fine_landmark_set``; all of them when too few are triangulated)."""
+        lm = self.map.landmarks
+        keep = lm.precise().cpu() if self.config.fine_landmark_set == "triangulated" else torch.ones(len(lm), dtype=torch.bool)
+        if int(keep.sum()) < self.config.pnp.min_inliers:
+            keep = torch.ones(len(lm), dtype=torch.bool)
+        return lm.xyz.detach().cpu()[keep].double().numpy(), lm.desc.detach().cpu()[keep].float()
+
     def fine_landmarks(self, kp, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
                        timer: _Timer, diag: dict, image: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, int]:
         """Render-and-match against the landmarks: at the current pose render depth,
@@ -396,13 +407,7 @@ class Localizer:
         from .guided import guided_matches, project_points
 
         cfg = self.config
-        lm = self.map.landmarks
-        if not hasattr(self, "_lm_xyz"):
-            keep = lm.precise().cpu() if cfg.fine_landmark_set == "triangulated" else torch.ones(len(lm), dtype=torch.bool)
-            if int(keep.sum()) < cfg.pnp.min_inliers:  # too few triangulated: all of them
-                keep = torch.ones(len(lm), dtype=torch.bool)
-            self._lm_xyz = lm.xyz.detach().cpu()[keep].double().numpy()
-            self._lm_desc = lm.desc.detach().cpu()[keep].float()
+        lm_xyz, lm_desc = self._fine_targets
         scale = max(width, height) / REFERENCE_SIDE_PX
         w4, h4 = max(MIN_RENDER_SIDE, round(width * cfg.verify_scale)), max(MIN_RENDER_SIDE, round(height * cfg.verify_scale))
         K4 = resize_intrinsics(K, width, height, w4, h4)
@@ -416,11 +421,11 @@ class Localizer:
             out = self._render(R, t, K4, w4, h4, features=False)
             depth = torch.where(out.alpha > 0.5, out.depth, torch.zeros_like(out.depth)).cpu().numpy()
             t0 = timer.add("render", t0)
-            vis, uv = project_points(self._lm_xyz, R, t, K, width, height, depth, K4)
+            vis, uv = project_points(lm_xyz, R, t, K, width, height, depth, K4)
             radius = cfg.fine_radius_px[min(i, len(cfg.fine_radius_px) - 1)] * scale
-            qi, li, _ = guided_matches(kp_uv, kp_desc, uv, self._lm_desc[torch.from_numpy(vis)], radius,
+            qi, li, _ = guided_matches(kp_uv, kp_desc, uv, lm_desc[torch.from_numpy(vis)], radius,
                                        min_similarity=cfg.fine_landmark_similarity, ratio=cfg.fine_landmark_ratio)
-            p2, p3 = kp_uv[qi], self._lm_xyz[vis[li]]
+            p2, p3 = kp_uv[qi], lm_xyz[vis[li]]
             t0 = timer.add("matching", t0)
             res = solve_pnp(p2, p3, K, width, height, pnp_cfg)
             timer.add("pnp", t0)
@@ -514,6 +519,17 @@ class Localizer:
         diag["fine_matches"] = geo  # (world points [M,3], query pixels [M,2]) of the last PnP's inliers
         return R, t, n_inl
 
+    def _at_warp_side(self, query: torch.Tensor, K: np.ndarray, width: int, height: int):
+        """The query [H,W,3] and K resized (area) to ``warp_max_side`` when larger:
+        (query, K, width, height)."""
+        side = self.config.warp_max_side
+        if not side or max(width, height) <= side:
+            return query, K, width, height
+        s = side / max(width, height)
+        w2, h2 = max(MIN_QUERY_SIDE, round(width * s)), max(MIN_QUERY_SIDE, round(height * s))
+        query = F.interpolate(query.permute(2, 0, 1)[None], (h2, w2), mode="area")[0].permute(1, 2, 0)
+        return query, resize_intrinsics(K, width, height, w2, h2), w2, h2
+
     def warp(self, query: torch.Tensor, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
              timer: _Timer, diag: dict, record: bool = False, geo=None):
         """Photometric refinement at ``warp_max_side``; query [H,W,3] float in [0,1].
@@ -521,15 +537,10 @@ class Localizer:
         ``geo``: optional (world points [M,3], pixels [M,2] at width x height) added as a
         robust reprojection term (Fine's inlier matches)."""
         t0 = time.perf_counter()
-        side = self.config.warp_max_side
-        if side and max(width, height) > side:
-            s = side / max(width, height)
-            w2, h2 = max(MIN_QUERY_SIDE, round(width * s)), max(MIN_QUERY_SIDE, round(height * s))
-            query = F.interpolate(query.permute(2, 0, 1)[None], (h2, w2), mode="area")[0].permute(1, 2, 0)
-            K = resize_intrinsics(K, width, height, w2, h2)
-            if geo is not None:
-                geo = (geo[0], geo[1] * np.array([w2 / width, h2 / height]))
-            width, height = w2, h2
+        query, K, w2, h2 = self._at_warp_side(query, K, width, height)
+        if geo is not None and (w2, h2) != (width, height):
+            geo = (geo[0], geo[1] * np.array([w2 / width, h2 / height]))
+        width, height = w2, h2
         out = self._render(R, t, K, width, height, features=False)
         t0 = timer.add("render", t0)
         wcfg = dataclasses.replace(self.config.warp, record=record) if record else self.config.warp
@@ -563,13 +574,7 @@ class Localizer:
         min_alpha), after a per-channel gain and bias fit (exposure): how well the map's
         photometry explains this query once aligned. No ground truth involved."""
         t0 = time.perf_counter()
-        side = self.config.warp_max_side
-        if side and max(width, height) > side:
-            s = side / max(width, height)
-            w2, h2 = max(MIN_QUERY_SIDE, round(width * s)), max(MIN_QUERY_SIDE, round(height * s))
-            query = F.interpolate(query.permute(2, 0, 1)[None], (h2, w2), mode="area")[0].permute(1, 2, 0)
-            K = resize_intrinsics(K, width, height, w2, h2)
-            width, height = w2, h2
+        query, K, width, height = self._at_warp_side(query, K, width, height)
         out = self._render(R, t, K, width, height, features=False)
         timer.add("render", t0)
         ok = out.alpha >= self.config.warp.min_alpha
