@@ -39,6 +39,7 @@ from ..errors import GsplatlocError, MapError
 from ..features import DESCRIPTOR_DIM, get_extractor, image_to_tensor, sample_dense
 from ..data.scene import Frame, Scene
 from .gaussians import GaussianMap
+from .losses import ssim as fused_ssim
 from .strategy import DensifyConfig, DensifyStrategy
 from ..util import atomic_path, resolve_device
 from ..util.config import ConfigError, check_config
@@ -294,8 +295,6 @@ class Trainer:
         )
 
     def train_step(self) -> dict:
-        import kornia
-
         cfg = self.cfg
         view = self._next_view()
         H, W = view.image_u8.shape[:2]
@@ -311,7 +310,7 @@ class Trainer:
         rgb = out.rgb
         gt = view.image
         l1 = (rgb - gt).abs().mean()
-        ssim = kornia.metrics.ssim(rgb.permute(2, 0, 1)[None], gt.permute(2, 0, 1)[None], 11).mean()
+        ssim = fused_ssim(rgb, gt)
         loss = (1 - cfg.lambda_dssim) * l1 + cfg.lambda_dssim * (1 - ssim)
         floss = torch.zeros((), device=self.device)
         if cfg.feature_weight > 0:
