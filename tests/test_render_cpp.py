@@ -21,6 +21,7 @@ import pytest
 import torch
 
 from gsplatloc.render import rasterize
+from gsplatloc.render.projection import project_gaussians
 from test_render import _maxdiff, _reference, _tiny_scene, make_scene
 
 rasterize_mod = importlib.import_module("gsplatloc.render.rasterize")  # not the function
@@ -28,6 +29,8 @@ cpp_backend = importlib.import_module("gsplatloc.render.cpp_backend")
 ENV = rasterize_mod.BACKEND_ENV
 GRAD_KEYS = ("means", "quats", "scales", "opacities", "colors", "features", "background",
              "viewmat")
+#: without viewmat: the cpp backend then projects in compiled code (project_cpp)
+FUSED_KEYS = tuple(k for k in GRAD_KEYS if k != "viewmat")
 OUT_KEYS = ("rgb", "depth", "alpha", "features")
 
 
@@ -71,7 +74,9 @@ def _assert_same_outputs(a, b, tol):
         assert getattr(a, key).dtype == getattr(b, key).dtype, key
         assert _maxdiff(getattr(a, key), getattr(b, key)) <= tol, key
     assert torch.equal(a.radii, b.radii) and torch.equal(a.visible, b.visible)
-    assert torch.equal(a.means2d, b.means2d) and torch.equal(a.depths, b.depths)
+    for key in ("means2d", "depths"):  # the compiled projection: float rounding
+        ta, tb = getattr(a, key), getattr(b, key)
+        assert _maxdiff(ta, tb) <= tol * (1.0 + (float(ta.abs().max()) if ta.numel() else 0))
 
 
 def _grads(scene, backend, keys=GRAD_KEYS, seed=0, **kw):
@@ -121,9 +126,10 @@ def test_float32_matches_torch(built, D):
     b = _render(s32, "cpp")
     assert b.rgb.dtype == torch.float32 and b.features.dtype == torch.float32
     _assert_same_outputs(a, b, 2e-4)
-    ga = _grads(s32, "torch")
-    gb = _grads(s32, "cpp")
-    _assert_same_grads(ga, gb, 1e-3)
+    for keys in (GRAD_KEYS, FUSED_KEYS):  # torch / compiled projection in the cpp backend
+        ga = _grads(s32, "torch", keys)
+        gb = _grads(s32, "cpp", keys)
+        _assert_same_grads(ga, gb, 1e-3)
 
 
 def test_feature_pixels_subset(built):
@@ -184,7 +190,8 @@ def test_edge_cases_match_torch(built, name):
         assert not b.alpha.any() and torch.equal(b.rgb, a.rgb)
     if name == "empty":
         return
-    _assert_same_grads(_grads(scene, "torch"), _grads(scene, "cpp"), 1e-9)
+    for keys in (GRAD_KEYS, FUSED_KEYS):
+        _assert_same_grads(_grads(scene, "torch", keys), _grads(scene, "cpp", keys), 1e-9)
     pix = torch.arange(0, scene["width"] * scene["height"], 7)
     a = _render(scene, "torch", feature_pixels=pix)
     b = _render(scene, "cpp", feature_pixels=pix)
@@ -194,10 +201,11 @@ def test_edge_cases_match_torch(built, name):
 # --------------------------------------------------------------------------- gradients
 
 
+@pytest.mark.parametrize("fused", [True, False], ids=["fused", "viewmat_grad"])
 @pytest.mark.parametrize("seed,D,mode,sh_degree", [(0, 64, "full", None), (1, 5, "subset", 3),
                                                    (2, 64, "subset", 1), (3, 4, "none", 0),
                                                    (4, 3, "full", 2)])
-def test_gradients_match_torch(built, seed, D, mode, sh_degree):
+def test_gradients_match_torch(built, seed, D, mode, sh_degree, fused):
     W, H = 41, 35
     scene = make_scene(300, W, H, seed=30 + seed, D=D, behind=4, sh_degree=sh_degree)
     kw = {"sh_degree": sh_degree}
@@ -206,13 +214,15 @@ def test_gradients_match_torch(built, seed, D, mode, sh_degree):
     if mode == "subset":
         g = torch.Generator().manual_seed(seed)
         kw["feature_pixels"] = torch.randint(0, W * H, (W * H // 5,), generator=g)
-    keys = tuple(k for k in GRAD_KEYS if not (k == "features" and mode == "none"))
+    keys = tuple(k for k in (FUSED_KEYS if fused else GRAD_KEYS)
+                 if not (k == "features" and mode == "none"))
     ga = _grads(scene, "torch", keys, seed=seed, **kw)
     gb = _grads(scene, "cpp", keys, seed=seed, **kw)
     _assert_same_grads(ga, gb, 1e-9)
 
 
-def test_gradients_match_reference_autograd(built):
+@pytest.mark.parametrize("keys", [GRAD_KEYS, FUSED_KEYS], ids=["viewmat_grad", "fused"])
+def test_gradients_match_reference_autograd(built, keys):
     scene = make_scene(250, 48, 40, seed=21, D=4, behind=3)
     g = torch.Generator().manual_seed(1)
     w = {k: torch.randn(s, generator=g, dtype=torch.float64)
@@ -220,22 +230,23 @@ def test_gradients_match_reference_autograd(built):
                       ("alpha", (40, 48)))}
 
     def grads(render_fn):
-        ins = {k: scene[k].clone().requires_grad_(True) for k in GRAD_KEYS}
+        ins = {k: scene[k].clone().requires_grad_(True) for k in keys}
         o = render_fn(dict(scene, **ins))
         o = o if isinstance(o, dict) else o.__dict__
         sum(((o[k] * w[k]).sum() for k in w)).backward()
-        return {k: ins[k].grad for k in GRAD_KEYS}
+        return {k: ins[k].grad for k in keys}
 
     _assert_same_grads(grads(_reference), grads(lambda s: _render(s, "cpp")), 1e-8)
 
 
-def test_gradcheck_through_rasterize(built):
+@pytest.mark.parametrize("keys", [GRAD_KEYS, FUSED_KEYS], ids=["viewmat_grad", "fused"])
+def test_gradcheck_through_rasterize(built, keys):
     scene = _tiny_scene(0)
     pix = torch.tensor([0, 5, 30, 100, 250, 479, 300, 5])
-    inputs = tuple(scene[k].clone().requires_grad_(True) for k in GRAD_KEYS)
+    inputs = tuple(scene[k].clone().requires_grad_(True) for k in keys)
 
     def fn(*args):
-        s = dict(scene, **dict(zip(GRAD_KEYS, args)))
+        s = dict(scene, **dict(zip(keys, args)))
         o = _render(s, "cpp")
         o2 = _render(s, "cpp", feature_pixels=pix)
         return o.rgb, o.features, o.depth, o.alpha, o2.features
@@ -281,6 +292,186 @@ def test_thread_count_invariance(built):
         torch.set_num_threads(before)
     _assert_same_outputs(a, b, 0.0)
     _assert_same_grads(ga, gb, 1e-12)
+
+
+# --------------------------------------------------------------------------- projection
+
+
+def _hard_projection_scene(n, W, H, dtype, seed, kc=16):
+    """Gaussians for the projection alone: behind the camera, beyond the far plane (see
+    the far_plane of the tests), far outside the frustum (the tangent clamp of the
+    Jacobian active), tiny, huge and zero-thickness scales, unnormalised and zero quats,
+    one mean at the camera centre (zero SH direction), K = 16 SH coefficients."""
+    scene = make_scene(n, W, H, seed=seed, dtype=dtype, sh_degree=3, behind=n // 10)
+    g = torch.Generator().manual_seed(100 + seed)
+    R, t = scene["viewmat"][:3, :3], scene["viewmat"][:3, 3]
+    cam = scene["means"] @ R.T + t
+    out = slice(n // 10, n // 3)  # x/z, y/z up to ~ +-4x the half field of view
+    cam[out, :2] *= 1 + 5 * torch.rand(cam[out].shape[0], 2, generator=g, dtype=dtype)
+    cam[n // 3: n // 3 + 5, 2] = torch.tensor([20.0, 30.0, 40.0, 1e-3, 0.0], dtype=dtype)
+    means = (cam - t) @ R
+    means[-1] = -(R.T @ t)  # exactly the camera centre: zero direction, depth 0
+    quats = scene["quats"] * torch.exp(2 * torch.randn(n, 1, generator=g, dtype=dtype))
+    quats[7] = 0.0
+    scales = scene["scales"].clone()
+    scales[1::9] *= 1e-6
+    scales[2::9] *= 50.0
+    scales[3::9, 1] = 0.0
+    colors = 0.5 * torch.randn(n, kc, 3, generator=g, dtype=dtype)
+    return dict(scene, means=means, quats=quats, scales=scales, colors=colors)
+
+
+def _torch_projection(means, quats, scales, colors, viewmat, K, W, H, sh_degree, **kw):
+    proj = project_gaussians(means, quats, scales, viewmat, K, W, H, **kw)
+    return proj, rasterize_mod._gaussian_colors(means, colors, viewmat, sh_degree,
+                                                means.dtype)
+
+
+def _assert_rows_close(a, b, rtol, name):
+    """|a - b| <= rtol * (largest |a| of the row + rtol * largest |a|): rows (Gaussians)
+    of very different gradient size (the zero-direction one) are each held to rtol."""
+    a2, b2 = a.reshape(a.shape[0], -1), b.reshape(b.shape[0], -1)
+    scale = a2.abs().amax(1, keepdim=True) + rtol * float(a2.abs().max())
+    bad = (a2 - b2).abs() > rtol * scale
+    assert not bad.any(), (name, int(bad.any(1).sum()), float((a2 - b2).abs().max()))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+@pytest.mark.parametrize("sh_degree", [None, 0, 1, 2, 3])
+def test_fused_projection_matches_torch(built, dtype, sh_degree):
+    W, H, n = 57, 43, 400
+    sc = _hard_projection_scene(n, W, H, dtype, seed=sh_degree or 0)
+    colors = sc["colors"][:, 0] if sh_degree is None else sc["colors"]
+    kw = dict(near_plane=0.05, far_plane=25.0, eps2d=0.3)
+    vm, K = sc["viewmat"], sc["K"]
+    ref_in = [t.clone().requires_grad_() for t in (sc["means"], sc["quats"], sc["scales"],
+                                                   colors)]
+    cpp_in = [t.detach().clone().requires_grad_() for t in ref_in]
+    pa, rgb_a = _torch_projection(*ref_in, vm, K, W, H, sh_degree, **kw)
+    pb, rgb_b = cpp_backend.project_cpp(*cpp_in, vm, K, W, H, sh_degree=sh_degree, **kw)
+    # the scene has every kind of Gaussian
+    z = pa.depths.detach()
+    assert (z < 0).any() and (z > 25.0).any() and pa.visible.sum() > 50
+    assert ((pa.means2d[:, 0] < -W) | (pa.means2d[:, 0] > 2 * W))[pa.visible].any()
+    assert ((~pa.visible) & (z > 0.05) & (z < 25.0)).any()  # off-image culls
+    rtol = 1e-10 if dtype == torch.float64 else 2e-4
+    assert torch.equal(pa.visible, pb.visible) and torch.equal(pa.radii, pb.radii)
+    assert pb.radii.dtype == torch.int32 and pb.visible.dtype == torch.bool
+    for name, a, b in (("means2d", pa.means2d, pb.means2d), ("conics", pa.conics, pb.conics),
+                       ("depths", pa.depths, pb.depths), ("rgb", rgb_a, rgb_b)):
+        assert b.dtype == dtype and b.shape == a.shape and torch.isfinite(b).all(), name
+        _assert_rows_close(a.detach(), b.detach(), rtol, name)
+    assert torch.equal(pb.means2d[(z <= 0.05) | (z >= 25.0)].detach(),
+                       torch.zeros_like(pb.means2d[(z <= 0.05) | (z >= 25.0)]))
+    # gradients for random incoming gradients on every output (culled Gaussians included)
+    g = torch.Generator().manual_seed(5)
+    outs_a = (pa.means2d, pa.conics, pa.depths, rgb_a)
+    outs_b = (pb.means2d, pb.conics, pb.depths, rgb_b)
+    ws = [torch.randn(o.shape, generator=g, dtype=dtype) for o in outs_a]
+    sum((o * w).sum() for o, w in zip(outs_a, ws)).backward()
+    sum((o * w).sum() for o, w in zip(outs_b, ws)).backward()
+    for name, a, b in zip(("means", "quats", "scales", "colors"), ref_in, cpp_in):
+        assert torch.isfinite(b.grad).all(), name
+        _assert_rows_close(a.grad, b.grad, 1e-9 if dtype == torch.float64 else 2e-3, name)
+    if sh_degree is not None:  # coefficients beyond (d + 1)^2: exactly zero
+        assert not cpp_in[3].grad[:, (sh_degree + 1) ** 2:].any()
+    # one output at a time (the others' gradients absent, as in a partial loss)
+    for k in range(4):
+        ins = [t.detach().clone().requires_grad_() for t in ref_in]
+        ref = [t.detach().clone().requires_grad_() for t in ref_in]
+        pb, rgb_b = cpp_backend.project_cpp(*ins, vm, K, W, H, sh_degree=sh_degree, **kw)
+        pa, rgb_a = _torch_projection(*ref, vm, K, W, H, sh_degree, **kw)
+        ob = (pb.means2d, pb.conics, pb.depths, rgb_b)[k]
+        oa = (pa.means2d, pa.conics, pa.depths, rgb_a)[k]
+        (oa * ws[k]).sum().backward()
+        (ob * ws[k]).sum().backward()
+        for name, a, b in zip(("means", "quats", "scales", "colors"), ref, ins):
+            if a.grad is None:
+                assert b.grad is None or not b.grad.any(), (k, name)
+            else:
+                _assert_rows_close(a.grad, b.grad, 1e-9 if dtype == torch.float64 else 2e-3,
+                                   (k, name))
+
+
+def test_fused_projection_zero_gradients_of_culled(built):
+    """Gaussians outside the depth range: means2d is the zero placeholder, so its
+    gradient reaches nothing; the compiled pass agrees."""
+    sc = _hard_projection_scene(200, 40, 30, torch.float64, seed=4)
+    ins = [sc[k].clone().requires_grad_() for k in ("means", "quats", "scales", "colors")]
+    p, _ = cpp_backend.project_cpp(*ins, sc["viewmat"], sc["K"], 40, 30, sh_degree=2)
+    culled = (p.depths <= 0.01).detach()
+    assert culled.sum() >= 20
+    (p.means2d * 3.0).sum().backward()
+    assert not ins[0].grad[culled].any() and ins[0].grad[~culled].abs().sum() > 0
+    assert ins[1].grad is None or not ins[1].grad.any()
+
+
+@pytest.mark.parametrize("sh_degree", [None, 1, 3])
+def test_gradcheck_fused_projection(built, sh_degree):
+    """The compiled projection Function in float64 w.r.t. means, quats, scales, colors
+    (in front, behind, beyond far, and clamped-tangent Gaussians; no ties at the clamps)."""
+    dt = torch.float64
+    g = torch.Generator().manual_seed(11)
+    W, H = 30, 24
+    K = torch.tensor([[28.0, 0, 14.0], [0, 30.0, 12.5], [0, 0, 1]], dtype=dt)
+    from test_render import _rot
+
+    vm = torch.eye(4, dtype=dt)
+    vm[:3, :3] = _rot(0.2, -0.1, 0.3, dt)
+    vm[:3, 3] = torch.tensor([0.1, -0.3, 0.4], dtype=dt)
+    cam = torch.tensor([[0.1, 0.2, 2.0], [-0.5, 0.3, 3.0], [4.0, -0.2, 2.5], [0.3, -3.5, 1.5],
+                        [0.2, 0.1, -1.0], [0.0, 0.3, 9.0], [-0.4, -0.4, 1.2]], dtype=dt)
+    means = (cam - vm[:3, 3]) @ vm[:3, :3]
+    n = means.shape[0]
+    quats = torch.randn(n, 4, generator=g, dtype=dt) * 1.7
+    scales = 0.05 + 0.2 * torch.rand(n, 3, generator=g, dtype=dt)
+    colors = (torch.rand(n, 3, generator=g, dtype=dt) if sh_degree is None
+              else 0.3 * torch.randn(n, 16, 3, generator=g, dtype=dt) + 0.2)
+    inputs = tuple(t.requires_grad_() for t in (means, quats, scales, colors))
+
+    def fn(m, q, s, c):
+        p, rgb = cpp_backend.project_cpp(m, q, s, c, vm, K, W, H, sh_degree=sh_degree,
+                                         far_plane=8.0)
+        return p.means2d, p.conics, p.depths, rgb
+
+    p, _ = cpp_backend.project_cpp(*inputs, vm, K, W, H, sh_degree=sh_degree, far_plane=8.0)
+    assert not p.visible.all() and p.visible.any()
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_cpp_backend_projection_paths(built, monkeypatch):
+    """cpp projects in compiled code unless viewmat / K require grad (then torch
+    autograd, and viewmat gets its gradient) or FUSED_PROJECTION is off."""
+    scene = make_scene(200, 40, 32, seed=41, D=3, behind=2, sh_degree=2)
+
+    def render(backend, viewmat_grad):
+        vm = scene["viewmat"].clone().requires_grad_(viewmat_grad)
+        means = scene["means"].clone().requires_grad_()
+        out = _render(dict(scene, viewmat=vm, means=means), backend, sh_degree=2)
+        out.rgb.square().sum().backward()
+        return out, vm.grad, means.grad
+
+    def fused(out):
+        return type(out.means2d.grad_fn).__name__.startswith("_ProjectCpp")
+
+    o_t, gv_t, gm_t = render("torch", True)
+    o_c, gv_c, gm_c = render("cpp", True)
+    assert not fused(o_c) and gv_c is not None and gv_c.abs().sum() > 0
+    assert _maxdiff(gv_t, gv_c) <= 1e-9 * float(gv_t.abs().max())
+    o_f, gv_f, gm_f = render("cpp", False)
+    assert fused(o_f) and gv_f is None
+    assert _maxdiff(gm_t, gm_f) <= 1e-9 * float(gm_t.abs().max())
+    assert _maxdiff(o_t.rgb, o_f.rgb) <= 1e-10
+    monkeypatch.setattr(cpp_backend, "FUSED_PROJECTION", False)
+    o_u, _, gm_u = render("cpp", False)
+    assert not fused(o_u)
+    assert _maxdiff(gm_t, gm_u) <= 1e-9 * float(gm_t.abs().max())
+    kgrad = scene["K"].clone().requires_grad_()
+    monkeypatch.setattr(cpp_backend, "FUSED_PROJECTION", True)
+    o_k = _render(dict(scene, K=kgrad), "cpp", sh_degree=2)
+    assert not fused(o_k)
+    o_k.rgb.sum().backward()
+    assert kgrad.grad is not None
 
 
 # --------------------------------------------------------------------------- selection

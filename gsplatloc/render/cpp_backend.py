@@ -1,10 +1,20 @@
-"""The "cpp" backend of :func:`gsplatloc.render.rasterize`: compiled CPU compositing.
+"""The "cpp" backend of :func:`gsplatloc.render.rasterize`: compiled CPU rendering.
 
-Projection and SH stay in PyTorch autograd (O(N), cheap); tile binning and the
-front-to-back compositing, forward and backward, run in C++ with OpenMP over 16x16
-tiles (``csrc/rasterize_cpu.cpp``), behind one :class:`torch.autograd.Function`.
-Same semantics as the torch backend (:mod:`.composite`, :mod:`.tiles`): the outputs
-agree to float rounding.
+Two compiled passes, each forward and backward behind one
+:class:`torch.autograd.Function`:
+
+* projection and SH colour (:func:`project_cpp`, ``csrc/project_cpu.cpp``; OpenMP over
+  Gaussians): the EWA projection of :func:`.projection.project_gaussians` and the
+  per-Gaussian RGB of ``rasterize._gaussian_colors`` fused per Gaussian, with gradients
+  to means, quats, scales and colors. It has no gradient for viewmat / K: when either
+  requires grad, ``rasterize`` keeps the PyTorch autograd projection (as it does when
+  :data:`FUSED_PROJECTION` is False);
+* tile binning and the front-to-back compositing (:func:`composite_cpp`,
+  ``csrc/rasterize_cpu.cpp``; OpenMP over 16x16 tiles).
+
+Same semantics as the torch backend (:mod:`.projection`, :mod:`.sh`, :mod:`.composite`,
+:mod:`.tiles`): the outputs agree to float rounding (radii and visibility exactly, but
+for a 3-sigma radius within rounding of an integer).
 
 The extension is compiled on first use with ``torch.utils.cpp_extension.load`` (ninja,
 a C++ compiler with OpenMP; ~30-60 s, once per machine) into
@@ -32,17 +42,23 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-__all__ = ["CACHE_ENV", "cpp_status", "composite_cpp", "load_extension"]
+__all__ = ["CACHE_ENV", "FUSED_PROJECTION", "cpp_status", "composite_cpp", "load_extension",
+           "project_cpp"]
 
 #: environment variable: cache root (default ~/.cache/gsplatloc)
 CACHE_ENV = "GSPLATLOC_CACHE_DIR"
-_SOURCES = ("rasterize_cpu.cpp",)
+_SOURCES = ("rasterize_cpu.cpp", "project_cpu.cpp")
 _CFLAGS = ("-O3", "-march=native", "-fopenmp")
 if platform.machine().lower() in ("x86_64", "amd64"):
     # the compositing loops run over 16 float lanes (one 4x4 pixel block): one AVX-512
     # register where -march=native has it (GCC's default for such CPUs is 256-bit)
     _CFLAGS += ("-mprefer-vector-width=512",)
 _LDFLAGS = ("-fopenmp",)
+
+#: the cpp backend projects the Gaussians and evaluates their SH colours in the compiled
+#: code (:func:`project_cpp`); False: in PyTorch autograd, as the torch backend does (a
+#: switch for benchmarks and tests, read at every render)
+FUSED_PROJECTION = True
 
 _lock = threading.Lock()
 _state: dict = {}  # "ext": module | None, "why": str
@@ -222,3 +238,64 @@ def composite_cpp(means2d: Tensor, conics: Tensor, opacities: Tensor, radii: Ten
     elif mode == "subset":
         feat = feat[inv]
     return rgb, dsum, alpha, feat
+
+
+class _ProjectCpp(torch.autograd.Function):
+    """Projection + SH colour of all Gaussians (``csrc/project_cpu.cpp``); gradients to
+    means, quats, scales and colors (not to viewmat / K: they must not require grad)."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, colors, viewmat, K, cam_center, cfg):
+        ctx.cfg = cfg
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(means, quats, scales, colors, viewmat, K, cam_center)
+        m2, conics, depths, radii, visible, rgb = _ext().project_forward(
+            means, quats, scales, colors, viewmat, K, cam_center, *cfg)
+        ctx.mark_non_differentiable(radii, visible)
+        return m2, conics, depths, radii, visible, rgb
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_m2, g_conics, g_depths, _g_radii, _g_visible, g_rgb):
+        means, quats, scales, colors, viewmat, K, cam_center = ctx.saved_tensors
+        empty = means.new_zeros(0)
+        gs = [empty if g is None else g.to(means.dtype).contiguous()
+              for g in (g_m2, g_conics, g_depths, g_rgb)]
+        g_means, g_quats, g_scales, g_colors = _ext().project_backward(
+            means, quats, scales, colors, viewmat, K, cam_center, *ctx.cfg, *gs)
+        need = ctx.needs_input_grad
+        return (g_means if need[0] else None, g_quats if need[1] else None,
+                g_scales if need[2] else None, g_colors if need[3] else None, None, None,
+                None, None)
+
+
+def project_cpp(means: Tensor, quats: Tensor, scales: Tensor, colors: Tensor, viewmat: Tensor,
+                K: Tensor, width: int, height: int, sh_degree: int | None = None,
+                near_plane: float = 0.01, far_plane: float = 1e10, eps2d: float = 0.3):
+    """:func:`.projection.project_gaussians` and the per-Gaussian colour of
+    :func:`.rasterize._gaussian_colors` in one compiled pass (forward and backward).
+
+    Args:
+        means [N,3], quats [N,4], scales [N,3]: as ``project_gaussians``; colors [N,3]
+            RGB, or [N,K,3] SH coefficients of degree ``sh_degree`` (rgb =
+            max(SH + 0.5, 0) towards camera centre -> mean).
+        viewmat [4,4], K [3,3]: constants here (no gradient; the caller keeps the torch
+            projection when they require grad).
+
+    Returns:
+        (:class:`.projection.Projection`, rgb [N,3]), in the dtype of ``means``.
+    """
+    from .projection import Projection
+
+    dtype = means.dtype
+    tensors = [t.to(dtype).contiguous() for t in (means, quats, scales, colors)]
+    viewmat, K = (t.detach().to(dtype).contiguous() for t in (viewmat, K))
+    # the camera centre exactly as _gaussian_colors computes it (a mean placed at it
+    # then has the zero direction in both)
+    cam_center = (-(viewmat[:3, :3].transpose(0, 1) @ viewmat[:3, 3])).contiguous()
+    cfg = (-1 if sh_degree is None else int(sh_degree), int(width), int(height),
+           float(near_plane), float(far_plane), float(eps2d))
+    m2, conics, depths, radii, visible, rgb = _ProjectCpp.apply(*tensors, viewmat, K,
+                                                                cam_center, cfg)
+    return Projection(means2d=m2, conics=conics, depths=depths, radii=radii,
+                      visible=visible), rgb

@@ -5,8 +5,10 @@ Two backends behind one contract:
 * "torch": plain PyTorch (any device): EWA projection with autograd
   (:mod:`.projection`), 16x16 tile binning (:mod:`.tiles`) and front-to-back compositing
   with an analytic backward pass (:mod:`.composite`).
-* "cpp": the same pipeline with tile binning and compositing (forward and backward)
-  compiled in C++/OpenMP for CPU tensors (:mod:`.cpp_backend`; built on first use).
+* "cpp": the same pipeline compiled in C++/OpenMP for CPU tensors (:mod:`.cpp_backend`;
+  built on first use): projection with SH colours, tile binning and compositing,
+  forward and backward (the projection in torch autograd when viewmat or K requires
+  grad).
 * "gsplat": gsplat's CUDA kernels (:mod:`.gsplat_backend`; the optional extra
   ``gsplatloc[cuda]``), for CUDA tensors. Its few semantic differences (alpha clamp
   0.999, opacity-aware tile culling, float32) are listed in that module.
@@ -30,7 +32,8 @@ from torch import Tensor
 
 from ..errors import GsplatlocError
 from .composite import ALPHA_MIN, composite
-from .cpp_backend import composite_cpp, cpp_status
+from . import cpp_backend
+from .cpp_backend import composite_cpp, cpp_status, project_cpp
 from .gsplat_backend import gsplat_status, rasterize_gsplat
 from .output import RenderOutput
 from .projection import project_gaussians
@@ -230,14 +233,25 @@ def _gaussian_colors(means, colors, viewmat, sh_degree, dtype) -> Tensor:
 def _rasterize_local(means, quats, scales, opacities, colors, viewmat, K, width, height,
                      features, background, sh_degree, feature_pixels, near_plane,
                      far_plane, eps2d, use_cpp=False) -> RenderOutput:
-    """The torch and cpp backends: projection and SH in autograd, then compositing."""
+    """The torch and cpp backends: projection and SH colours, then compositing.
+
+    cpp projects and evaluates the colours in compiled code too (``project_cpp``) unless
+    viewmat or K requires grad (the compiled pass has no gradient for them) or
+    ``cpp_backend.FUSED_PROJECTION`` is off; otherwise both are torch autograd.
+    """
     dtype = means.dtype
     K = K.to(dtype)
     viewmat = viewmat.to(dtype)
     opacities = opacities.to(dtype)
-    proj = project_gaussians(means, quats, scales, viewmat, K, width, height,
-                             near_plane=near_plane, far_plane=far_plane, eps2d=eps2d)
-    rgb_g = _gaussian_colors(means, colors, viewmat, sh_degree, dtype)
+    if use_cpp and cpp_backend.FUSED_PROJECTION and not (viewmat.requires_grad
+                                                         or K.requires_grad):
+        proj, rgb_g = project_cpp(means, quats, scales, colors, viewmat, K, width, height,
+                                  sh_degree=sh_degree, near_plane=near_plane,
+                                  far_plane=far_plane, eps2d=eps2d)
+    else:
+        proj = project_gaussians(means, quats, scales, viewmat, K, width, height,
+                                 near_plane=near_plane, far_plane=far_plane, eps2d=eps2d)
+        rgb_g = _gaussian_colors(means, colors, viewmat, sh_degree, dtype)
     # Only Gaussians that can reach alpha >= 1/255 somewhere are binned; the lists hold
     # indices into the full arrays, so that nothing [N, D]-sized is gathered or scattered.
     active = proj.visible & (opacities.detach() >= ALPHA_MIN)

@@ -1027,10 +1027,25 @@ torch::Tensor tile_counts(const std::vector<torch::Tensor>& tensors, int64_t wid
 
 }  // namespace
 
+// Projection and SH colour, forward and backward (project_cpu.cpp).
+std::vector<torch::Tensor> project_forward(
+    const torch::Tensor& means, const torch::Tensor& quats, const torch::Tensor& scales,
+    const torch::Tensor& colors, const torch::Tensor& viewmat, const torch::Tensor& K,
+    const torch::Tensor& cam_center, int64_t sh_degree, int64_t width, int64_t height,
+    double near_plane, double far_plane, double eps2d);
+std::vector<torch::Tensor> project_backward(
+    const torch::Tensor& means, const torch::Tensor& quats, const torch::Tensor& scales,
+    const torch::Tensor& colors, const torch::Tensor& viewmat, const torch::Tensor& K,
+    const torch::Tensor& cam_center, int64_t sh_degree, int64_t width, int64_t height,
+    double near_plane, double far_plane, double eps2d, const torch::Tensor& g_means2d,
+    const torch::Tensor& g_conics, const torch::Tensor& g_depths, const torch::Tensor& g_rgb);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "composite forward (CPU)");
   m.def("backward", &backward, "composite backward (CPU)");
   m.def("tile_counts", &tile_counts, "tile list lengths");
   m.def("depth_order", &depth_order, "active indices sorted by depth (stable)");
+  m.def("project_forward", &project_forward, "projection and SH colour forward (CPU)");
+  m.def("project_backward", &project_backward, "projection and SH colour backward (CPU)");
   m.def("num_threads", []() { return omp_get_max_threads(); });
 }
