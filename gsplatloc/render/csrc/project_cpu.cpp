@@ -348,8 +348,11 @@ void backward_impl(const Args& in, const Camera<S>& cm, const S* gm2, const S* g
     S gm[3] = {0, 0, 0};                     // d means (the SH direction's part)
     S gq[4] = {0, 0, 0, 0}, gs[3] = {0, 0, 0};
 
-    // ---- colour
-    if (grgb) {
+    // ---- colour (every entry of g_colors written here: it is allocated uninitialised)
+    S* gco = g_colors + (deg < 0 ? 3 * i : i * kc * 3);
+    if (!grgb) {
+      for (int64_t k = 0; k < (deg < 0 ? 3 : kc * 3); ++k) gco[k] = 0;
+    } else {
       const S* gr = grgb + 3 * i;
       if (deg < 0) {
         for (int ch = 0; ch < 3; ++ch) g_colors[3 * i + ch] = gr[ch];
@@ -363,7 +366,6 @@ void backward_impl(const Args& in, const Camera<S>& cm, const S* gm2, const S* g
           sh_basis<S>(deg, dr.d[0], dr.d[1], dr.d[2], Y, dY);
         }
         const S* co = colors + i * kc * 3;
-        S* gco = g_colors + i * kc * 3;
         S gsh[3];
         for (int ch = 0; ch < 3; ++ch) {
           S acc = 0;
@@ -372,6 +374,7 @@ void backward_impl(const Args& in, const Camera<S>& cm, const S* gm2, const S* g
         }
         for (int k = 0; k < nb; ++k)
           for (int ch = 0; ch < 3; ++ch) gco[3 * k + ch] = gsh[ch] * Y[k];
+        for (int64_t k = 3 * nb; k < 3 * kc; ++k) gco[k] = 0;  // unused coefficients
         if (deg > 0) {
           S gd[3] = {0, 0, 0};
           for (int k = 1; k < nb; ++k) {
@@ -531,7 +534,7 @@ std::vector<torch::Tensor> project_backward(
   if (g_depths.numel()) check(g_depths, "g_depths", st, {n});
   if (g_rgb.numel()) check(g_rgb, "g_rgb", st, {n, 3});
   std::vector<torch::Tensor> out{means.new_empty({n, 3}), quats.new_empty({n, 4}),
-                                 scales.new_empty({n, 3}), torch::zeros_like(colors)};
+                                 scales.new_empty({n, 3}), torch::empty_like(colors)};
   AT_DISPATCH_FLOATING_TYPES(st, "gsplatloc_project_backward", [&] {
     using S = scalar_t;
     auto cm = make_camera<S>(viewmat, K, cam_center, width, height, near_plane, far_plane,
