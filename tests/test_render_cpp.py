@@ -461,7 +461,7 @@ def test_cpp_backend_projection_paths(built, monkeypatch):
     o_f, gv_f, gm_f = render("cpp", False)
     assert fused(o_f) and gv_f is None
     assert _maxdiff(gm_t, gm_f) <= 1e-9 * float(gm_t.abs().max())
-    assert _maxdiff(o_t.rgb, o_f.rgb) <= 1e-10
+    assert _maxdiff(o_t.rgb.detach(), o_f.rgb.detach()) <= 1e-10
     monkeypatch.setattr(cpp_backend, "FUSED_PROJECTION", False)
     o_u, _, gm_u = render("cpp", False)
     assert not fused(o_u)
