@@ -19,7 +19,7 @@ from ..errors import GsplatlocError
 from ..util import to_jsonable
 
 #: the demo's CPU settings: the whole demo in under 5 minutes on a 2-core machine
-DEMO_CPU = dict(iterations=1000, max_side=320, feature_max_side=640, max_gaussians=60_000)
+DEMO_CPU = dict(iterations=2000, max_side=320, feature_max_side=640, max_gaussians=60_000)
 
 
 def _stage(msg: str, t0: float) -> float:
