@@ -167,6 +167,9 @@ def build_landmarks(gmap, frames: Sequence, extractor, max_side: int, config: Op
     xyz, fused, support, tri = _merge(xyz, fused, support, tri, views, cfg)
     meta = {"detected": n_detected, "verified": int(keep.sum()), "triangulated": int(tri.sum()), "landmarks": len(xyz),
             "views": len(frames), "time_s": round(time.time() - t0, 1), "config": dataclasses.asdict(cfg)}
+    # descriptors at the precision landmarks.npz stores (float16, renormalised as load()
+    # does): a map localizes the same in memory, right after build_map, as saved and reloaded
+    fused = F.normalize(fused.half().float(), dim=-1)
     return Landmarks(xyz, fused, support, meta, tri)
 
 

@@ -73,7 +73,9 @@ def test_save_load_and_map_round_trip(room_map, landmarks, tmp_path):
     back = GaussianMap.load(dst)
     assert back.landmarks is not None and len(back.landmarks) == len(landmarks)
     assert torch.allclose(back.landmarks.xyz, landmarks.xyz)
-    assert torch.allclose(back.landmarks.desc, landmarks.desc, atol=2e-3)  # stored as float16
+    # stored as float16; build_landmarks already rounds to that precision, so a map
+    # localizes the same in memory as saved and reloaded
+    assert torch.equal(back.landmarks.desc, landmarks.desc)
     # a truncated landmarks file is a clear error, not a silent fallback
     p = dst / LANDMARKS_FILE
     p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
