@@ -99,7 +99,12 @@ class LocalizerConfig:
     fine_matching: Literal["auto", "landmarks", "features"] = "auto"
     fine_top_k: int = 4096  # query keypoints for guided matching (Coarse uses the first top_k)
     fine_radius_px: tuple = (12.0, 6.0, 4.0)  # search radius per iteration (px at 640; the last repeats)
-    fine_landmark_similarity: float = 0.6
+    # smallest cosine of a guided match. Measured (Fine median cm / deg on maps rebuilt after
+    # the compiled projection; tum_fr3_cabinet, strecha_entry-P10, ngp_fox, demo room):
+    # 0.6: 1.153 / 0.521, 1.804 / 0.039, 0.227 / 0.027, 0.421 / 0.108; 0.7: 0.895 / 0.512,
+    # 1.727 / 0.034, 0.221 / 0.028, 0.437 / 0.113 (taken); 0.8: 1.025 / 0.502, 1.899 / 0.037,
+    # 0.228 / 0.027, 0.413 / 0.111; 0.7 with radii (12, 6, 4, 3): 0.902, 1.68, 0.212, 0.476
+    fine_landmark_similarity: float = 0.7
     # ratio test among a keypoint's candidates (None: off) and the PnP threshold (px at
     # 640) on the guided matches. Measured (Fine median cm / deg; tum_fr3_cabinet,
     # strecha_entry-P10, ngp_fox): 3 px + ratio 0.95: 1.53 / 0.654, 1.89 / 0.040, 0.239 /
