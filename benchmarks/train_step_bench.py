@@ -33,15 +33,14 @@ def main() -> None:
 
     from gsplatloc.data import load_scene
     from gsplatloc.mapping.gaussians import GaussianMap
-    from gsplatloc.mapping.trainer import (Trainer, TrainConfig, prepare_views, scene_extent,
-                                           sparse_depth_targets)
+    from gsplatloc.mapping.trainer import (Trainer, TrainConfig, attach_sparse_depth, prepare_views,
+                                           scene_extent)
     from gsplatloc.render import cpp_backend
 
     scene = load_scene(args.scene)
     cfg = TrainConfig(max_side=args.max_side, device="cpu").resolved()
     views = prepare_views(scene.mapping, cfg, progress=False, with_depth=False)
-    for v in views:
-        v.sparse_pix, v.sparse_depth = sparse_depth_targets(scene.points, v, cfg.sparse_depth_cell)
+    attach_sparse_depth(views, scene.points, cfg.sparse_depth_cell)
     trainer = Trainer(GaussianMap.load(args.map), views, cfg, scene_extent(scene.mapping))
     # past densification and with every SH degree active: steps of one size
     trainer.step = max(cfg.densify.refine_stop, cfg.sh_degree * cfg.sh_increase_every) + 1

@@ -73,6 +73,13 @@ class LandmarkConfig:
                      unit=("min_alpha", "min_support_similarity", "merge_similarity", "min_keypoint_similarity"))
 
 
+def stored_descriptors(desc: torch.Tensor) -> torch.Tensor:
+    """Descriptors [M,D] as ``landmarks.npz`` holds them: float16, renormalised to unit
+    length in float32 (what :meth:`Landmarks.load` returns and :func:`build_landmarks`
+    keeps in memory)."""
+    return F.normalize(desc.half().float(), dim=-1)
+
+
 @dataclass
 class Landmarks:
     """xyz [M,3] world points, desc [M,D] unit descriptors, support [M] views,
@@ -124,7 +131,7 @@ class Landmarks:
                 or (tri is not None and tri.shape != (xyz.shape[0],)):
             raise MapError(f"{path}: inconsistent landmark arrays {xyz.shape}, {desc.shape}, {sup.shape}"
                            + ("" if tri is None else f", {tri.shape}"))
-        return Landmarks(torch.from_numpy(xyz).to(device), F.normalize(torch.from_numpy(desc).float(), dim=-1).to(device),
+        return Landmarks(torch.from_numpy(xyz).to(device), stored_descriptors(torch.from_numpy(desc)).to(device),
                          torch.from_numpy(sup.astype(np.int64)).to(device),
                          triangulated=None if tri is None else torch.from_numpy(tri.astype(bool)).to(device))
 
@@ -167,10 +174,9 @@ def build_landmarks(gmap, frames: Sequence, extractor, max_side: int, config: Op
     xyz, fused, support, tri = _merge(xyz, fused, support, tri, views, cfg)
     meta = {"detected": n_detected, "verified": int(keep.sum()), "triangulated": int(tri.sum()), "landmarks": len(xyz),
             "views": len(frames), "time_s": round(time.time() - t0, 1), "config": dataclasses.asdict(cfg)}
-    # descriptors at the precision landmarks.npz stores (float16, renormalised as load()
-    # does): a map localizes the same in memory, right after build_map, as saved and reloaded
-    fused = F.normalize(fused.half().float(), dim=-1)
-    return Landmarks(xyz, fused, support, meta, tri)
+    # at the precision landmarks.npz stores: a map localizes the same in memory, right
+    # after build_map, as saved and reloaded
+    return Landmarks(xyz, stored_descriptors(fused), support, meta, tri)
 
 
 def _detect_and_lift(gmap, frame, extractor, max_side: int, cfg: LandmarkConfig):

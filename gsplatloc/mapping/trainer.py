@@ -205,6 +205,13 @@ def sparse_depth_targets(points: np.ndarray, view: TrainView, cell: int = 4) -> 
     return torch.from_numpy(pix).to(dev), torch.from_numpy(z[keep]).float().to(dev)
 
 
+def attach_sparse_depth(views: list[TrainView], points: np.ndarray, cell: int = 4) -> None:
+    """Set every view's ``sparse_pix`` / ``sparse_depth`` (:func:`sparse_depth_targets`)
+    from the scene points [N,3]."""
+    for v in views:
+        v.sparse_pix, v.sparse_depth = sparse_depth_targets(points, v, cell)
+
+
 def feature_targets(view: TrainView, pix: torch.Tensor, width: int, height: int) -> torch.Tensor:
     """XFeat descriptors [P,64] at flat training-pixel indices ``pix`` [P] (bilinear, unit norm)."""
     u = (pix % width).float() + 0.5
@@ -449,8 +456,7 @@ def build_map(scene: Scene, config: Optional[TrainConfig] = None, out: Optional[
     need_depth = cfg.depth_weight > 0 or cfg.feature_init == "sample"
     views = prepare_views(scene.mapping, cfg, progress=progress, with_depth=need_depth)
     if cfg.sparse_depth_weight > 0 and len(scene.points):
-        for v in views:
-            v.sparse_pix, v.sparse_depth = sparse_depth_targets(scene.points, v, cfg.sparse_depth_cell)
+        attach_sparse_depth(views, scene.points, cfg.sparse_depth_cell)
     t_feat = time.time() - t0
     extent = scene_extent(scene.mapping)
     ckpt = None

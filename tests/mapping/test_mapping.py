@@ -170,15 +170,14 @@ def test_sparse_depth_targets_keep_the_nearest_points(tiny_scene):
 def test_sparse_depth_supervision_pulls_rendered_depth_to_the_points(tiny_scene):
     """Training with the points' depths as targets leaves the rendered depth closer to
     them than training without (same seed, same steps)."""
-    from gsplatloc.mapping.trainer import sparse_depth_targets
+    from gsplatloc.mapping.trainer import attach_sparse_depth
 
     errs = {}
     for w in (0.0, 1.0):
         cfg = TrainConfig(iterations=60, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
                           feature_weight=0.0, sparse_depth_weight=w, checkpoint_every=0, landmarks=False).resolved()
         views = prepare_views(tiny_scene.mapping, cfg, progress=False)
-        for v in views:
-            v.sparse_pix, v.sparse_depth = sparse_depth_targets(tiny_scene.points, v, cfg.sparse_depth_cell)
+        attach_sparse_depth(views, tiny_scene.points, cfg.sparse_depth_cell)
         gm = initial_map(tiny_scene, cfg, views, np.random.default_rng(0))
         tr = Trainer(gm, views, cfg, scene_extent(tiny_scene.mapping))
         while tr.step < cfg.iterations:
