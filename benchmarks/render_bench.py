@@ -16,8 +16,12 @@ sigma around 1.5 px, anisotropic, a tail of large ones) and opacities. For each 
 - ``forward_s``: inference render (torch.no_grad), full-resolution 64-D features;
 - ``forward_grad_s`` / ``forward_backward_s``: with autograd, full 64-D feature map,
   backward of an L1 loss on rgb, features and depth (the loss is included);
+- ``raster_forward_backward_s``: the rasterizer alone, forward and backward from fixed
+  output gradients (those of that L1 loss: sign / count), no loss evaluated -- what a
+  kernel benchmark measures; the loss costs the same for every backend;
 - ``train_*``: the training setting, features composited at ``feature_pixels`` =
-  a random 1/16 of the pixels (rgb, depth, alpha at full resolution);
+  a random 1/16 of the pixels (rgb, depth, alpha at full resolution;
+  ``train_raster_*``: without the loss, as above);
 - ``peak_mem_mb``: CPU: peak resident set size of a fresh worker process above its
   level just before the first render (Linux VmHWM); CUDA: torch.cuda max allocated;
 - statistics of the 16x16 tile lists (the 3-sigma rule), so that the scene's realism
@@ -161,12 +165,33 @@ def run_scene(name: str, device: str, reps: int, backend: str = "torch") -> dict
         for t in params.values():
             t.grad = None
 
+    # the rasterizer alone: backward from fixed output gradients (those of the L1 loss
+    # above at a typical point, sign / count), no loss evaluated; the loss itself costs
+    # the same for every backend (on CPU about 0.15 s for the 640x480x64 feature image)
+    ug = torch.Generator().manual_seed(3)
+
+    def _sign(*shape, scale=1.0):
+        n = math.prod(shape)
+        return (torch.randint(0, 2, shape, generator=ug) * 2.0 - 1.0).mul_(scale / n).to(device)
+
+    g_rgb, g_depth = _sign(height, width, 3), _sign(height, width, scale=0.1)
+    g_feat, g_feat_sub = _sign(height, width, FEATURE_DIM), _sign(pix.numel(), FEATURE_DIM)
+
+    def raster_fwd_bwd(feature_pixels=None):
+        out = render(feature_pixels, **params)
+        gf = g_feat if feature_pixels is None else g_feat_sub
+        torch.autograd.backward([out.rgb, out.features, out.depth], [g_rgb, gf, g_depth])
+        for t in params.values():
+            t.grad = None
+
     timed = {
         "forward": fwd_nograd,
         "forward_grad": fwd_grad,
         "forward_backward": fwd_bwd,
+        "raster_forward_backward": raster_fwd_bwd,
         "train_forward_grad": lambda: fwd_grad(pix),
         "train_forward_backward": lambda: fwd_bwd(pix),
+        "train_raster_forward_backward": lambda: raster_fwd_bwd(pix),
     }
     result: dict = {"backend": backend, "threads": torch.get_num_threads()}
     for key, fn in timed.items():
