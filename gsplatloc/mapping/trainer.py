@@ -54,7 +54,11 @@ class TrainConfig:
     """Mapping settings. Defaults are the CPU settings (minutes for ~50 images)."""
 
     iterations: int = 2000
-    max_side: int = 320  # training render resolution (longer image side)
+    # training render resolution (longer image side). 640 px, the queries' resolution, since
+    # the compiled CPU rasterizer: builds of 409-557 s on the dev scenes (320 px: 149-199 s),
+    # query-view PSNR at 640 px +0.1 / +2.2 / +1.4 dB (tum / strecha / ngp_fox), Base 2.38 ->
+    # 1.74, 7.19 -> 1.29, 0.207 -> 0.181 cm, Fine 0.90 -> 1.07, 1.73 -> 1.83, 0.221 -> 0.177 cm
+    max_side: int = 640
     feature_max_side: int = REFERENCE_SIDE_PX  # XFeat targets are computed at this resolution
     sh_degree: int = 3
     sh_increase_every: int = 400
@@ -115,8 +119,8 @@ class TrainConfig:
 
 
 def cpu_or_gpu_defaults(device: str = "auto") -> TrainConfig:
-    """CPU defaults (2000 steps, 320 px renders), or on CUDA the paper's 15k steps at full
-    feature resolution."""
+    """CPU defaults (2000 steps, 640 px renders, at most 80k Gaussians), or on CUDA the
+    paper's 15k steps with up to 1M Gaussians."""
     dev = resolve_device(device)
     if dev.startswith("cuda"):
         return TrainConfig(iterations=15_000, max_side=640, feature_max_side=640, max_gaussians=1_000_000,
