@@ -178,17 +178,29 @@ def _pyramid(query: torch.Tensor, rgb: torch.Tensor, depth: torch.Tensor, alpha:
 
 def _projection_jacobian(X: torch.Tensor, zi: torch.Tensor, fx, fy) -> torch.Tensor:
     """d(u, v)/d(xi) [M,2,6] of pinhole pixels of camera points X [M,3] (zi = 1/z [M])
-    under a left se(3) increment X' = X + w x X + v (xi = (v, w))."""
-    zero, one = torch.zeros_like(zi), torch.ones_like(zi)
+    under a left se(3) increment X' = X + w x X + v (xi = (v, w)).
+
+    In closed form: with du/dX = (a, 0, c), a = fx/z, c = -fx x/z^2 and dv/dX = (0, b, e),
+    b = fy/z, e = -fy y/z^2, and dX/dw = -[X]x, the rows are
+    (a, 0, c, c y, a z - c x, -a y) and (0, b, e, e y - b z, -e x, b x)."""
     Xx, Xy, Xz = X.unbind(-1)
-    du = torch.stack([fx * zi, zero, -fx * Xx * zi * zi], -1)  # d(u)/dX [M,3]
-    dv = torch.stack([zero, fy * zi, -fy * Xy * zi * zi], -1)
-    dX = torch.stack([  # dX/d(xi) = [I | -[X]x]  [M,3,6]
-        torch.stack([one, zero, zero, zero, Xz, -Xy], -1),
-        torch.stack([zero, one, zero, -Xz, zero, Xx], -1),
-        torch.stack([zero, zero, one, Xy, -Xx, zero], -1),
-    ], 1)
-    return torch.stack([(du[:, None, :] @ dX)[:, 0], (dv[:, None, :] @ dX)[:, 0]], 1)
+    a = fx * zi
+    b = fy * zi
+    c = -a * Xx * zi
+    e = -b * Xy * zi
+    J = X.new_zeros(X.shape[0], 2, 6)
+    J[:, 0, 0] = a
+    J[:, 0, 2] = c
+    J[:, 0, 3] = c * Xy
+    J[:, 0, 4] = a * Xz - c * Xx
+    J[:, 0, 5] = -a * Xy
+    J[:, 1, 1] = b
+    J[:, 1, 2] = e
+    J[:, 1, 3] = e * Xy - b * Xz
+    J[:, 1, 4] = -e * Xx
+    J[:, 1, 5] = b * Xx
+    return J
+
 
 def _residuals(level: _Level, Rrel: torch.Tensor, trel: torch.Tensor, ab: torch.Tensor, jacobian: bool = True):
     """Warp reference points with (Rrel, trel) -> residuals [M,C], Jacobians [M,C,6+2], mask."""
@@ -370,8 +382,8 @@ def _lm_level(prob: _GNProblem, li: int, pose, iterations: int, best: list, reco
         pose, state = cand, (rn, Jn, loss_n)
         if record is not None:
             record(pose)
-        if is_finest:
-            _keep_best(prob, pose, best)
+        if is_finest and loss_n < best[0]:  # loss_n is the finest level's score (prob.score)
+            best[:] = [loss_n, pose, int(okn.sum())]
         if float(delta[:6].abs().max()) < 1e-7:
             break
     return pose, steps
