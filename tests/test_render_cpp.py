@@ -132,6 +132,35 @@ def test_float32_matches_torch(built, D):
         _assert_same_grads(ga, gb, 1e-3)
 
 
+def test_large_outputs_come_from_reused_blocks(built):
+    """Outputs of 8 MB and more (here a 64-D float32 feature image of 8.5 MB, and the
+    10 MB feature gradient of 40k Gaussians) come from a pool of reused blocks, so that no
+    render faults a fresh mapping in: a freed output's block serves the next render,
+    which must overwrite all of it. A sparse scene (mostly empty tiles) rendered into the
+    block of a dense one, and gradients in a block that held others, match the torch
+    backend."""
+    W, H = 260, 128
+
+    def f32(scene):
+        return {k: (v.float() if torch.is_tensor(v) else v) for k, v in scene.items()}
+
+    dense = f32(make_scene(3000, W, H, seed=11, D=64))
+    a = _render(dense, "cpp")
+    assert a.features.nbytes >= 8 << 20
+    ptr = a.features.data_ptr()
+    del a
+    sparse = f32(make_scene(40, W, H, seed=12, D=64))
+    b = _render(sparse, "cpp")
+    assert b.features.data_ptr() == ptr  # the dense render's block, reused
+    _assert_same_outputs(_render(sparse, "torch"), b, 2e-4)
+    del b
+    many = [f32(make_scene(40_000, 64, 48, seed=s, D=64)) for s in (13, 14)]
+    first = _grads(many[0], "cpp", FUSED_KEYS)
+    assert first["features"].nbytes >= 8 << 20
+    del first
+    _assert_same_grads(_grads(many[1], "torch", FUSED_KEYS), _grads(many[1], "cpp", FUSED_KEYS), 1e-3)
+
+
 def test_feature_pixels_subset(built):
     W, H = 53, 38
     scene = make_scene(300, W, H, seed=8, D=64)

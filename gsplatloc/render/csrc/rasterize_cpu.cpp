@@ -30,9 +30,15 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
+#include <mutex>
 #include <type_traits>
+#include <utility>
 #include <vector>
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 namespace {
 
@@ -803,6 +809,81 @@ void backward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>&
   }
 }
 
+// Large outputs (a 640x480x64 float feature image is 79 MB) from a small pool of reused
+// blocks: a fresh allocation of that size is a new mapping whose ~20k pages the kernel
+// faults in and zeroes on first touch, which took a quarter of a 100k-Gaussian render's
+// time (perf: page faults, memcg charging, clear_page). Blocks are 2 MB-aligned with
+// transparent huge pages requested; a block returns to the pool when its tensor is freed
+// (at most POOL_BLOCKS blocks / POOL_BYTES are kept, the rest go back to the system).
+constexpr size_t POOL_MIN_BYTES = size_t(8) << 20;
+constexpr size_t POOL_ALIGN = size_t(2) << 20;
+constexpr size_t POOL_BYTES = size_t(512) << 20;
+constexpr size_t POOL_BLOCKS = 6;
+
+struct BlockPool {
+  std::mutex m;
+  std::vector<std::pair<void*, size_t>> free_blocks;
+  size_t held = 0;
+};
+
+BlockPool& block_pool() {
+  static BlockPool* p = new BlockPool();  // never destroyed: tensors may outlive statics
+  return *p;
+}
+
+void release_block(void* ptr, size_t size) {
+  BlockPool& bp = block_pool();
+  {
+    std::lock_guard<std::mutex> g(bp.m);
+    if (bp.free_blocks.size() < POOL_BLOCKS && bp.held + size <= POOL_BYTES) {
+      bp.free_blocks.emplace_back(ptr, size);
+      bp.held += size;
+      return;
+    }
+  }
+  std::free(ptr);
+}
+
+// An uninitialised CPU tensor; from the pool when it is large.
+torch::Tensor pooled_empty(at::IntArrayRef shape, const torch::TensorOptions& opt) {
+  int64_t numel = 1;
+  for (int64_t d : shape) numel *= d;
+  const size_t bytes = size_t(numel) * c10::elementSize(c10::typeMetaToScalarType(opt.dtype()));
+  if (bytes < POOL_MIN_BYTES) return torch::empty(shape, opt);
+  const size_t cap = (bytes + POOL_ALIGN - 1) / POOL_ALIGN * POOL_ALIGN;
+  void* ptr = nullptr;
+  size_t size = 0;
+  {
+    BlockPool& bp = block_pool();
+    std::lock_guard<std::mutex> g(bp.m);
+    int best = -1;  // the smallest free block that fits without wasting half of it
+    for (int i = 0; i < int(bp.free_blocks.size()); ++i) {
+      const size_t sz = bp.free_blocks[i].second;
+      if (sz >= cap && sz <= 2 * cap && (best < 0 || sz < bp.free_blocks[best].second)) best = i;
+    }
+    if (best >= 0) {
+      std::tie(ptr, size) = bp.free_blocks[best];
+      bp.free_blocks.erase(bp.free_blocks.begin() + best);
+      bp.held -= size;
+    }
+  }
+  if (!ptr) {
+    ptr = std::aligned_alloc(POOL_ALIGN, cap);
+    if (!ptr) return torch::empty(shape, opt);
+    size = cap;
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    madvise(ptr, cap, MADV_HUGEPAGE);  // advisory: ignored where THP is off
+#endif
+  }
+  return torch::from_blob(ptr, shape, [ptr, size](void*) { release_block(ptr, size); }, opt);
+}
+
+torch::Tensor pooled_zeros(at::IntArrayRef shape, const torch::TensorOptions& opt) {
+  torch::Tensor t = pooled_empty(shape, opt);
+  if (t.numel()) std::memset(t.data_ptr(), 0, t.nbytes());
+  return t;
+}
+
 void check(const torch::Tensor& t, const char* name, torch::ScalarType st) {
   TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
   TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
@@ -869,7 +950,7 @@ std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& tensors, in
   // feature subset are all written too (each belongs to one pixel)
   const bool any = in.order.numel() > 0;
   auto alloc = [&](at::IntArrayRef shape) {
-    return any ? torch::empty(shape, opt) : torch::zeros(shape, opt);
+    return any ? pooled_empty(shape, opt) : pooled_zeros(shape, opt);
   };
   std::vector<torch::Tensor> out{alloc({height, width, 3}), alloc({height, width}),
                                  alloc({height, width}), alloc({feat_rows, D})};
@@ -934,9 +1015,10 @@ std::vector<torch::Tensor> backward(const std::vector<torch::Tensor>& tensors, i
   Grid gr(in.width, in.height);
   check(g_base, "g_base", in.means2d.scalar_type());
   if (g_feat.numel()) check(g_feat, "g_feat", in.means2d.scalar_type());
-  std::vector<torch::Tensor> out{torch::zeros_like(in.means2d), torch::zeros_like(in.conics),
-                                 torch::zeros_like(in.opac), torch::zeros_like(in.base_vals),
-                                 torch::zeros_like(in.feat_vals)};
+  auto zeros_like = [](const torch::Tensor& t) { return pooled_zeros(t.sizes(), t.options()); };
+  std::vector<torch::Tensor> out{zeros_like(in.means2d), zeros_like(in.conics),
+                                 zeros_like(in.opac), zeros_like(in.base_vals),
+                                 zeros_like(in.feat_vals)};
   if (in.order.numel() == 0) return out;
   const int64_t D = in.feat_vals.size(1);
   AT_DISPATCH_FLOATING_TYPES(in.means2d.scalar_type(), "gsplatloc_backward", [&] {
