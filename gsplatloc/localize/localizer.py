@@ -128,6 +128,14 @@ class LocalizerConfig:
     # feature map (no landmarks, the paper) always warps.
     fine_warp: Literal["auto", "on", "off"] = "auto"
     fine_warp_min_psnr: float = 30.0
+    # "auto" first scores the render at Fine's own pose (the warp's reference render, so no
+    # extra render) and skips the warp when that PSNR is below fine_warp_min_psnr minus
+    # this margin. On the dev scenes' 640 px maps the warp raised it by at most 1.1 dB (29
+    # queries), so every skipped warp was one the gate undid: the same poses, Fine per
+    # query 0.90 -> 0.47 s (tum_fr3_cabinet), 0.85 -> 0.38 s (strecha_entry-P10). On the
+    # generated room one query of 18 gains 4.1 dB (26.2 -> 30.3) and now stays at its
+    # matched pose (room Fine 0.437 -> 0.466 cm). None: always warp, then gate
+    fine_warp_skip_margin: Optional[float] = 1.5
     # ... the joint optimum kept only if it raises the photometric loss by at most this
     # fraction (measured: 0.90-1.15 on tum_fr3_cabinet, > 2.0 on a 400-iteration map whose
     # rendered features pull Fine off)
@@ -155,6 +163,7 @@ class LocalizerConfig:
                                "fine_reproj_error", "fine_max_move", "fine_max_rotation_deg", "warp_max_side",
                                "landmark_reproj_error", "fine_top_k", "fine_landmark_reproj_error"),
                      nonnegative=("fine_iterations", "fine_stop_translation", "fine_stop_rotation_deg", "min_opacity",
+                                  "fine_warp_skip_margin",
                                   "geo_tolerance"),
                      unit=("ratio", "fine_min_alpha", "hypotheses_below_ratio", "verify_scale", "fine_scale",
                            "fine_landmark_ratio"))
@@ -535,19 +544,29 @@ class Localizer:
         query = F.interpolate(query.permute(2, 0, 1)[None], (h2, w2), mode="area")[0].permute(1, 2, 0)
         return query, resize_intrinsics(K, width, height, w2, h2), w2, h2
 
+    def warp_reference(self, query: torch.Tensor, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int,
+                       height: int, timer: _Timer):
+        """The query [H,W,3] and K at ``warp_max_side`` and the map's render there at (R, t):
+        (query, K, width, height, RenderOutput), what :meth:`warp` and
+        :meth:`aligned_psnr` compare."""
+        t0 = time.perf_counter()
+        query, K, w2, h2 = self._at_warp_side(query, K, width, height)
+        out = self._render(R, t, K, w2, h2, features=False)
+        timer.add("render", t0)
+        return query, K, w2, h2, out
+
     def warp(self, query: torch.Tensor, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
-             timer: _Timer, diag: dict, record: bool = False, geo=None):
+             timer: _Timer, diag: dict, record: bool = False, geo=None, reference=None):
         """Photometric refinement at ``warp_max_side``; query [H,W,3] float in [0,1].
 
         ``geo``: optional (world points [M,3], pixels [M,2] at width x height) added as a
-        robust reprojection term (Fine's inlier matches)."""
+        robust reprojection term (Fine's inlier matches). ``reference``: this pose's
+        :meth:`warp_reference` when already rendered."""
+        w0, h0 = width, height
+        query, K, width, height, out = reference or self.warp_reference(query, R, t, K, width, height, timer)
+        if geo is not None and (width, height) != (w0, h0):
+            geo = (geo[0], geo[1] * np.array([width / w0, height / h0]))
         t0 = time.perf_counter()
-        query, K, w2, h2 = self._at_warp_side(query, K, width, height)
-        if geo is not None and (w2, h2) != (width, height):
-            geo = (geo[0], geo[1] * np.array([w2 / width, h2 / height]))
-        width, height = w2, h2
-        out = self._render(R, t, K, width, height, features=False)
-        t0 = timer.add("render", t0)
         wcfg = dataclasses.replace(self.config.warp, record=record) if record else self.config.warp
         T = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=self.device)  # noqa: E731
         args = (query, out.rgb.clamp(0, 1), out.depth, out.alpha, T(K), T(R), T(t), wcfg)
@@ -573,15 +592,13 @@ class Localizer:
         return res.R.double().cpu().numpy(), res.t.double().cpu().numpy()
 
     def aligned_psnr(self, query: torch.Tensor, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int,
-                     timer: _Timer) -> float:
+                     timer: _Timer, reference=None) -> float:
         """PSNR (dB) of the render at (R, t) against the query [H,W,3] in [0,1], at the
         warp's resolution, over the pixels the map covers (alpha >= the warp's
         min_alpha), after a per-channel gain and bias fit (exposure): how well the map's
-        photometry explains this query once aligned. No ground truth involved."""
-        t0 = time.perf_counter()
-        query, K, width, height = self._at_warp_side(query, K, width, height)
-        out = self._render(R, t, K, width, height, features=False)
-        timer.add("render", t0)
+        photometry explains this query once aligned. No ground truth involved.
+        ``reference``: this pose's :meth:`warp_reference` when already rendered."""
+        query, K, width, height, out = reference or self.warp_reference(query, R, t, K, width, height, timer)
         ok = out.alpha >= self.config.warp.min_alpha
         if int(ok.sum()) < MIN_VALID_PIXELS:
             return float("-inf")
@@ -706,15 +723,27 @@ class Localizer:
             d["fine_pose"] = q.unroll(R, t)
         warp = self.config.fine_warp if d.get("fine_matching") == "landmarks" else "on"
         if v == "base" or (v == "fine" and warp != "off"):
-            geo = d.get("fine_matches") if v == "fine" and self.config.fine_geometric else None
-            Rf, tf = R, t
-            R, t = self.warp(q.tensor.permute(1, 2, 0), R, t, q.K, W, H, tv, d, record=record, geo=geo)
-            if v == "fine" and warp == "auto" and d.get("fine_matches") is not None:
-                # (when Fine's matching found no pose, the warp's is the only refinement)
-                d["warp_psnr"] = self.aligned_psnr(q.tensor.permute(1, 2, 0), R, t, q.K, W, H, tv)
-                d["fine_warp_kept"] = d["warp_psnr"] >= self.config.fine_warp_min_psnr
-                if not d["fine_warp_kept"]:
-                    R, t = Rf, tf
+            cfg = self.config
+            geo = d.get("fine_matches") if v == "fine" and cfg.fine_geometric else None
+            # (when Fine's matching found no pose, the warp's is the only refinement)
+            gate = v == "fine" and warp == "auto" and d.get("fine_matches") is not None
+            query = q.tensor.permute(1, 2, 0)
+            ref = self.warp_reference(query, R, t, q.K, W, H, tv)
+            skip = False
+            if gate and cfg.fine_warp_skip_margin is not None:
+                d["warp_psnr_before"] = self.aligned_psnr(query, R, t, q.K, W, H, tv, reference=ref)
+                skip = d["warp_psnr_before"] < cfg.fine_warp_min_psnr - cfg.fine_warp_skip_margin
+            if skip:
+                d["fine_warp_kept"] = False
+                d["fine_warp_skipped"] = True
+            else:
+                Rf, tf = R, t
+                R, t = self.warp(query, R, t, q.K, W, H, tv, d, record=record, geo=geo, reference=ref)
+                if gate:
+                    d["warp_psnr"] = self.aligned_psnr(query, R, t, q.K, W, H, tv)
+                    d["fine_warp_kept"] = d["warp_psnr"] >= cfg.fine_warp_min_psnr
+                    if not d["fine_warp_kept"]:
+                        R, t = Rf, tf
         tv.t["total"] = shared_elapsed + (time.perf_counter() - t_v)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             return LocalizationResult(name, False, None, None, n, tv.t, d, "non-finite pose")

@@ -113,3 +113,31 @@ def test_fine_without_landmarks_matches_rendered_features(room_map):
     loc = Localizer(plain, "cpu", LocalizerConfig(fine_matching="landmarks"))
     with pytest.raises(Exception, match="no landmarks"):
         loc.fine(None, np.eye(3), np.zeros(3), K, 100, 80, None, {})
+
+
+def test_fine_skips_the_warp_its_gate_would_undo(room_scene, room_map):
+    """``fine_warp="auto"`` scores the render at Fine's matched pose first: below
+    fine_warp_min_psnr - fine_warp_skip_margin the warp is skipped and the matched pose
+    kept -- the pose the gate gives after a warp it undoes; above, the warp runs."""
+    gm = room_map[0]
+    f = room_scene.queries[1]
+    img, Kq = f.load_image(), f.camera.K
+
+    def fine(**cfg):
+        return Localizer(gm, "cpu", LocalizerConfig(**cfg)).localize(img, Kq, variant="fine")
+
+    skipped = fine(fine_warp_min_psnr=100.0)  # no render explains a query at 100 dB
+    d = skipped.diagnostics
+    assert d["fine_warp_skipped"] and not d["fine_warp_kept"] and "warp_psnr" not in d
+    assert "warp_iterations" not in d  # the warp did not run
+    assert d["warp_psnr_before"] < 100.0 - 1.5
+    np.testing.assert_allclose(skipped.R, d["fine_pose"][0])
+    np.testing.assert_allclose(skipped.t, d["fine_pose"][1])
+    undone = fine(fine_warp_min_psnr=100.0, fine_warp_skip_margin=None)  # warp, then gate
+    assert "warp_iterations" in undone.diagnostics and not undone.diagnostics["fine_warp_kept"]
+    np.testing.assert_allclose(undone.R, skipped.R)
+    np.testing.assert_allclose(undone.t, skipped.t)
+    kept = fine(fine_warp_min_psnr=0.0)  # every aligned render passes: warped and kept
+    assert kept.diagnostics["fine_warp_kept"] and not kept.diagnostics.get("fine_warp_skipped")
+    assert kept.diagnostics["warp_psnr"] >= kept.diagnostics["warp_psnr_before"] - 1.0
+    assert not np.allclose(kept.t, skipped.t)
