@@ -38,7 +38,11 @@ class WarpConfig:
     max_pixels: int = 30_000  # reference pixels used per level (strongest gradients first)
     min_alpha: float = 0.95
     max_depth_edge: float = 0.02  # relative depth jump to a 4-neighbour that masks a pixel
-    huber: float = 0.05  # Huber threshold on colour residuals (0..1 units)
+    # Huber threshold on colour residuals (0..1 units). 0.07 since the 640 px maps (was 0.05):
+    # Base median cm ngp_fox 0.181 -> 0.145, strecha 1.285 -> 1.272, tum 1.736 -> 1.688 (a
+    # second tum build 1.661 -> 1.185), generated room 0.549 -> 0.476; 0.1 and 0.15 help tum
+    # more but cost the room (0.728, 1.381) and strecha (0.15: 2.17)
+    huber: float = 0.07
     affine_brightness: bool = True
     damping: float = 1e-4  # LM damping (relative to the diagonal)
     brightness_prior: float = 1e-3  # per-residual weight of the prior holding gain/bias
