@@ -386,17 +386,17 @@ def _lm_level(prob: _GNProblem, li: int, pose, iterations: int, best: list, reco
         pose, state = cand, (rn, Jn, loss_n)
         if record is not None:
             record(pose)
-        if is_finest and loss_n < best[0]:  # loss_n is the finest level's score (prob.score)
-            best[:] = [loss_n, pose, int(okn.sum())]
+        if is_finest:  # loss_n is the finest level's score (what prob.score computes)
+            _keep_best(best, pose, loss_n, int(okn.sum()))
         if float(delta[:6].abs().max()) < 1e-7:
             break
     return pose, steps
 
 
-def _keep_best(prob: _GNProblem, pose, best: list) -> None:
-    sc, n_ok = prob.score(*pose)
-    if sc < best[0]:
-        best[:] = [sc, pose, n_ok]
+def _keep_best(best: list, pose, score: float, n_ok: int) -> None:
+    """best = [score, pose, valid pixels] of the lowest finest-level score seen."""
+    if score < best[0]:
+        best[:] = [score, pose, n_ok]
 
 
 def _level_iterations(cfg: WarpConfig, num_levels: int) -> list[int]:
@@ -441,7 +441,7 @@ def refine_gauss_newton(query: torch.Tensor, rgb: torch.Tensor, depth: torch.Ten
         pose, steps = _lm_level(prob, li, pose, its, best, record)
         total += steps
         if li < len(levels) - 1:
-            _keep_best(prob, pose, best)
+            _keep_best(best, pose, *prob.score(*pose))
     loss_f, (Rrel, trel, ab), npx = best
     photo = _score(finest, Rrel, trel, ab, prob.k)[0] if prob.lam_g > 0 else loss_f
     R, t = _compose(Rrel, trel, R0, t0)
