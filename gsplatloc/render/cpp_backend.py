@@ -168,9 +168,10 @@ class _CompositeCpp(torch.autograd.Function):
     def forward(ctx, means2d, conics, opacities, base_vals, feat_vals, st):
         ctx.st = st
         ctx.save_for_backward(means2d, conics, opacities, base_vals, feat_vals)
-        rgb, dsum, alpha, feat = _ext().forward(
+        rgb, dsum, alpha, feat, *binning = _ext().forward(
             st.tensors(means2d, conics, opacities, base_vals, feat_vals), st.width,
             st.height, st.feat_rows)
+        ctx.binning = binning  # packed Gaussians, tile offsets and lists: binned once per step
         return rgb, dsum, alpha, feat
 
     @staticmethod
@@ -189,7 +190,7 @@ class _CompositeCpp(torch.autograd.Function):
             g_feat = g_feat.to(feat_vals.dtype).contiguous()
         grads = _ext().backward(
             st.tensors(means2d, conics, opacities, base_vals, feat_vals), w, h,
-            g_base.view(h * w, 5), g_feat)
+            g_base.view(h * w, 5), g_feat, ctx.binning)
         return (*grads, None)
 
 

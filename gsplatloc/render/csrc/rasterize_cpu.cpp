@@ -23,7 +23,7 @@
 #include <torch/extension.h>
 
 #include <omp.h>
-#if defined(__AVX512F__)
+#if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
 #endif
 
@@ -64,10 +64,12 @@ struct Grid {
   int tiles() const { return tiles_x * tiles_y; }
 };
 
+static_assert(sizeof(Packed<float>) == 9 * sizeof(float) && sizeof(Packed<double>) == 9 * sizeof(double),
+              "Packed is stored as [M, 9] tensors");
+
 template <typename S>
-std::vector<Packed<S>> pack(const S* means2d, const S* conics, const S* opac,
-                            const int64_t* order, int64_t m) {
-  std::vector<Packed<S>> p(m);
+void pack(const S* means2d, const S* conics, const S* opac, const int64_t* order, int64_t m,
+          Packed<S>* p) {
 #pragma omp parallel for schedule(static)
   for (int64_t r = 0; r < m; ++r) {
     const int64_t g = order[r];
@@ -86,7 +88,6 @@ std::vector<Packed<S>> pack(const S* means2d, const S* conics, const S* opac,
     e.ey = S(std::min(std::sqrt(lvl * e.a / det) * 1.001 + 1e-3, 1e9));
     p[r] = e;
   }
-  return p;
 }
 
 // Range [t0, t1) of tiles (size `size`) whose pixel centres meet [c - e, c + e].
@@ -116,27 +117,54 @@ inline void tile_rect(const Packed<S>& e, S radius, const Grid& gr, int rect[4])
 }
 
 // Counting sort of (tile, rank) pairs by tile; ranks stay in depth order within a tile.
+// Parallel over NCHUNK fixed chunks of consecutive ranks: each chunk counts its pairs per
+// tile, the prefix sums give every (chunk, tile) its start, and each chunk fills its
+// part; chunk k's ranks precede chunk k+1's in every tile, so the lists are those of a
+// serial pass. Returns offsets [tiles + 1] and ranks [pairs] (int32).
+constexpr int NCHUNK = 16;
+
 template <typename S>
-void bin(const std::vector<Packed<S>>& p, const S* radii_s, const Grid& gr,
-         std::vector<int32_t>& offsets, std::vector<int32_t>& ranks) {
-  const int64_t m = int64_t(p.size());
+std::pair<torch::Tensor, torch::Tensor> bin(const Packed<S>* p, int64_t m, const S* radii_s,
+                                            const Grid& gr) {
+  const int nt = gr.tiles();
   std::vector<int32_t> rects(4 * m);
+  std::vector<int32_t> start(size_t(NCHUNK) * nt, 0);  // per chunk: count, then fill position
+  auto chunk = [m](int k) { return m * k / NCHUNK; };
 #pragma omp parallel for schedule(static)
-  for (int64_t r = 0; r < m; ++r) tile_rect(p[r], radii_s[r], gr, &rects[4 * r]);
-  offsets.assign(gr.tiles() + 1, 0);
-  for (int64_t r = 0; r < m; ++r) {
-    const int32_t* q = &rects[4 * r];
-    for (int ty = q[2]; ty < q[3]; ++ty)
-      for (int tx = q[0]; tx < q[1]; ++tx) offsets[ty * gr.tiles_x + tx + 1]++;
+  for (int k = 0; k < NCHUNK; ++k) {
+    int32_t* c = &start[size_t(k) * nt];
+    for (int64_t r = chunk(k); r < chunk(k + 1); ++r) {
+      int32_t* q = &rects[4 * r];
+      tile_rect(p[r], radii_s[r], gr, q);
+      for (int ty = q[2]; ty < q[3]; ++ty)
+        for (int tx = q[0]; tx < q[1]; ++tx) c[ty * gr.tiles_x + tx]++;
+    }
   }
-  for (int t = 0; t < gr.tiles(); ++t) offsets[t + 1] += offsets[t];
-  ranks.resize(offsets[gr.tiles()]);
-  std::vector<int32_t> fill(offsets.begin(), offsets.end() - 1);
-  for (int64_t r = 0; r < m; ++r) {
-    const int32_t* q = &rects[4 * r];
-    for (int ty = q[2]; ty < q[3]; ++ty)
-      for (int tx = q[0]; tx < q[1]; ++tx) ranks[fill[ty * gr.tiles_x + tx]++] = int32_t(r);
+  auto offsets_t = torch::empty({nt + 1}, torch::kInt);
+  int32_t* offsets = offsets_t.data_ptr<int32_t>();
+  int64_t pos = 0;
+  for (int t = 0; t < nt; ++t) {
+    offsets[t] = int32_t(pos);
+    for (int k = 0; k < NCHUNK; ++k) {
+      const int32_t n = start[size_t(k) * nt + t];
+      start[size_t(k) * nt + t] = int32_t(pos);
+      pos += n;
+    }
   }
+  TORCH_CHECK(pos < (int64_t(1) << 31), "too many (tile, Gaussian) pairs for int32 lists");
+  offsets[nt] = int32_t(pos);
+  auto ranks_t = torch::empty({pos}, torch::kInt);
+  int32_t* ranks = ranks_t.data_ptr<int32_t>();
+#pragma omp parallel for schedule(static)
+  for (int k = 0; k < NCHUNK; ++k) {
+    int32_t* f = &start[size_t(k) * nt];
+    for (int64_t r = chunk(k); r < chunk(k + 1); ++r) {
+      const int32_t* q = &rects[4 * r];
+      for (int ty = q[2]; ty < q[3]; ++ty)
+        for (int tx = q[0]; tx < q[1]; ++tx) ranks[f[ty * gr.tiles_x + tx]++] = int32_t(r);
+    }
+  }
+  return {offsets_t, ranks_t};
 }
 
 // The tile's Gaussians gathered, and per sub-block the local indices that can reach it.
@@ -150,7 +178,7 @@ struct TileLists {
   std::vector<S> vals;
   std::vector<int> sub[NSB];
 
-  void build(const std::vector<Packed<S>>& p, const int32_t* rk, int n, const int64_t* order,
+  void build(const Packed<S>* p, const int32_t* rk, int n, const int64_t* order,
              const S* base_vals, const S* feat_vals, int D, int tx, int ty) {
     g.resize(n);
     base.resize(n);
@@ -299,28 +327,44 @@ void sub_block_rows(const TileLists<S>& tl, const std::vector<int>& lst, const L
   }
 }
 
-// float: 16-lane vectors (GCC/Clang vector extensions), one lane per pixel.
+// float: vectors of the machine's native width (GCC/Clang vector extensions): 16 lanes
+// with AVX-512, 8 otherwise (AVX2). A 4x4 sub-block is NV = 16 / VL of them. (Wider
+// vector types than the hardware's are lowered through the stack, many times slower.)
+#if defined(__AVX512F__)
+constexpr int VL = 16;
+#else
+constexpr int VL = 8;
+#endif
+constexpr int NV = SBP / VL;
+typedef float vfN __attribute__((vector_size(4 * VL)));
+typedef int32_t viN __attribute__((vector_size(4 * VL)));
+// 16-lane vectors: the AVX-512 shuffle trees below
 typedef float vf16 __attribute__((vector_size(64)));
-typedef int32_t vi16 __attribute__((vector_size(64)));
 
-inline vf16 exp_neg_v(vf16 x) {  // e^x for x <= 0, as exp_neg
+inline vfN exp_neg_v(vfN x) {  // e^x for x <= 0, as exp_neg
   // e^-30 = 1e-13 is far below 1/255; a lower floor would produce denormals (slow)
-  x = x > -30.0f ? x : vf16{} - 30.0f;
-  const vf16 nf = x * 1.44269504088896341f - 0.5f;
-  const vi16 ni = __builtin_convertvector(nf, vi16);  // trunc: round to nearest for x <= 0
-  const vf16 n = __builtin_convertvector(ni, vf16);
-  vf16 r = x - n * 0.693359375f;
+  x = x > -30.0f ? x : vfN{} - 30.0f;
+  const vfN nf = x * 1.44269504088896341f - 0.5f;
+  const viN ni = __builtin_convertvector(nf, viN);  // trunc: round to nearest for x <= 0
+  const vfN n = __builtin_convertvector(ni, vfN);
+  vfN r = x - n * 0.693359375f;
   r = r - n * -2.12194440e-4f;
-  vf16 y = r * 1.9875691500e-4f + 1.3981999507e-3f;
+  vfN y = r * 1.9875691500e-4f + 1.3981999507e-3f;
   y = y * r + 8.3334519073e-3f;
   y = y * r + 4.1665795894e-2f;
   y = y * r + 1.6666665459e-1f;
   y = y * r + 5.0000001201e-1f;
   y = y * r * r + r + 1.0f;
-  const vi16 bits = (ni + 127) << 23;
-  return y * reinterpret_cast<const vf16&>(bits);
+  const viN bits = (ni + 127) << 23;
+  return y * reinterpret_cast<const vfN&>(bits);
 }
 
+inline vfN loadN(const float* p) {
+  vfN v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+inline void storeN(float* p, vfN v) { std::memcpy(p, &v, sizeof(v)); }
 inline vf16 load16(const float* p) {
   vf16 v;
   std::memcpy(&v, p, sizeof(v));
@@ -329,12 +373,14 @@ inline vf16 load16(const float* p) {
 inline void store16(float* p, vf16 v) { std::memcpy(p, &v, sizeof(v)); }
 
 // Bit p set where lane p of the comparison result is true.
-inline uint32_t lane_bits(vi16 m) {
+inline uint32_t lane_bits(viN m) {
 #if defined(__AVX512F__)
   return _mm512_movepi32_mask(reinterpret_cast<__m512i&>(m));
+#elif defined(__AVX2__)
+  return uint32_t(_mm256_movemask_ps(reinterpret_cast<__m256&>(m)));
 #else
   uint32_t b = 0;
-  for (int p = 0; p < SBP; ++p) b |= uint32_t(m[p] & 1) << p;
+  for (int p = 0; p < VL; ++p) b |= uint32_t(m[p] & 1) << p;
   return b;
 #endif
 }
@@ -342,35 +388,47 @@ inline uint32_t lane_bits(vi16 m) {
 template <>
 void sub_block_rows<float>(const TileLists<float>& tl, const std::vector<int>& lst,
                            const Lanes<float>& ln, Rows<float>& rw) {
-  const vf16 px = load16(ln.px), py = load16(ln.py);
-  vf16 T = vf16{} + 1.0f;
-  vi16 live;
-  for (int p = 0; p < SBP; ++p) live[p] = ((ln.valid >> p) & 1) ? -1 : 0;
+  vfN px[NV], py[NV], T[NV];
+  viN live[NV];
+  for (int k = 0; k < NV; ++k) {
+    px[k] = loadN(ln.px + k * VL);
+    py[k] = loadN(ln.py + k * VL);
+    T[k] = vfN{} + 1.0f;
+    for (int p = 0; p < VL; ++p) live[k][p] = ((ln.valid >> (k * VL + p)) & 1) ? -1 : 0;
+  }
   uint32_t alive = ln.valid;
   rw.reserve(int(lst.size()));
   for (int l : lst) {
     if (!alive) break;
     const Packed<float>& e = tl.g[l];
-    const vf16 dx = px - e.mx, dy = py - e.my;
-    const vf16 q = e.a * dx * dx + (2.0f * e.b) * dx * dy + e.c * dy * dy;
-    vf16 a = e.o * exp_neg_v(-0.5f * q);
-    a = q <= e.qmax ? a : vf16{};
-    a = a < float(ALPHA_MAX) ? a : vf16{} + float(ALPHA_MAX);
-    const vf16 nT = T * (1.0f - a);
-    const vi16 use = live & (a >= float(ALPHA_MIN));
-    const vi16 stop = use & (nT <= float(T_MIN));
-    const vi16 take = use & ~stop;
-    live &= ~stop;
-    alive = lane_bits(live);
-    const uint32_t bits = lane_bits(take);
+    vfN wt[NV], a[NV];
+    uint32_t bits = 0, still = 0;
+    for (int k = 0; k < NV; ++k) {
+      const vfN dx = px[k] - e.mx, dy = py[k] - e.my;
+      const vfN q = e.a * dx * dx + (2.0f * e.b) * dx * dy + e.c * dy * dy;
+      vfN ak = e.o * exp_neg_v(-0.5f * q);
+      ak = q <= e.qmax ? ak : vfN{};
+      ak = ak < float(ALPHA_MAX) ? ak : vfN{} + float(ALPHA_MAX);
+      const vfN nT = T[k] * (1.0f - ak);
+      const viN use = live[k] & (ak >= float(ALPHA_MIN));
+      const viN stop = use & (nT <= float(T_MIN));
+      const viN take = use & ~stop;
+      live[k] &= ~stop;
+      still |= lane_bits(live[k]) << (k * VL);
+      bits |= lane_bits(take) << (k * VL);
+      wt[k] = take ? ak * T[k] : vfN{};
+      T[k] = take ? nT : T[k];
+      a[k] = ak;
+    }
+    alive = still;
     if (!bits) continue;
-    const vf16 wt = take ? a * T : vf16{};
-    T = take ? nT : T;
     const int r = rw.n++;
     rw.idx[r] = l;
     rw.mask[r] = bits;
-    store16(rw.w.data() + size_t(r) * SBP, wt);
-    store16(rw.alpha.data() + size_t(r) * SBP, a);
+    for (int k = 0; k < NV; ++k) {
+      storeN(rw.w.data() + size_t(r) * SBP + k * VL, wt[k]);
+      storeN(rw.alpha.data() + size_t(r) * SBP + k * VL, a[k]);
+    }
   }
 }
 
@@ -418,30 +476,40 @@ void features_sparse(const TileLists<S>& tl, const Rows<S>& rw, uint32_t fmask, 
 }
 
 // float, D = 64: the same sums per group of 4 lanes (one pixel row of the sub-block)
-// in 16 vector registers ([4 lanes, 64]), updated densely by every row that reaches
-// the group (w = 0 adds an exact 0: the sums are those of features_sparse), stored
-// straight into the output rows dst[p] (null: no feature row).
+// in vector registers ([4 lanes, FCH] per pass over the rows: all 64 with AVX-512's 32
+// registers, 16 at a time with AVX2's 16 half-width ones, where more would spill),
+// updated densely by every row that reaches the group (w = 0 adds an exact 0: the sums
+// are those of features_sparse), stored straight into the output rows dst[p] (null: no
+// feature row).
+#if defined(__AVX512F__)
+constexpr int FCH = 64;
+#else
+constexpr int FCH = 16;
+#endif
+
 inline void features_f64(const TileLists<float>& tl, const Rows<float>& rw, uint32_t fmask,
                          float* const dst[SBP]) {
-  constexpr int D = 64, V = D / 16;
+  constexpr int D = 64, V = FCH / VL;
   for (int q = 0; q < SBP / 4; ++q) {
     if (!((fmask >> (4 * q)) & 15)) continue;
-    vf16 acc[4][V] = {};
-    for (int r = 0; r < rw.n; ++r) {
-      if (!((rw.mask[r] >> (4 * q)) & 15)) continue;
-      const float* f = tl.feat[rw.idx[r]];
-      const float* w = rw.w_row(r) + 4 * q;
-      vf16 fv[V];
-      for (int k = 0; k < V; ++k) fv[k] = load16(f + 16 * k);
-      for (int j = 0; j < 4; ++j) {
-        const float wj = w[j];
-        for (int k = 0; k < V; ++k) acc[j][k] += wj * fv[k];
+    for (int c0 = 0; c0 < D; c0 += FCH) {
+      vfN acc[4][V] = {};
+      for (int r = 0; r < rw.n; ++r) {
+        if (!((rw.mask[r] >> (4 * q)) & 15)) continue;
+        const float* f = tl.feat[rw.idx[r]] + c0;
+        const float* w = rw.w_row(r) + 4 * q;
+        vfN fv[V];
+        for (int k = 0; k < V; ++k) fv[k] = loadN(f + VL * k);
+        for (int j = 0; j < 4; ++j) {
+          const float wj = w[j];
+          for (int k = 0; k < V; ++k) acc[j][k] += wj * fv[k];
+        }
       }
-    }
-    for (int j = 0; j < 4; ++j) {
-      float* o = dst[4 * q + j];
-      if (o)
-        for (int k = 0; k < V; ++k) store16(o + 16 * k, acc[j][k]);
+      for (int j = 0; j < 4; ++j) {
+        float* o = dst[4 * q + j];
+        if (o)
+          for (int k = 0; k < V; ++k) storeN(o + c0 + VL * k, acc[j][k]);
+      }
     }
   }
 }
@@ -500,8 +568,8 @@ inline void for_sub_blocks(int t, const Grid& gr, F&& fn) {
 }
 
 template <typename S, int DC>
-void forward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>& offsets,
-                   const std::vector<int32_t>& ranks, const Grid& gr, const FwdArgs<S>& a) {
+void forward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ranks,
+                   const Grid& gr, const FwdArgs<S>& a) {
 #pragma omp parallel
   {
     TileLists<S> tl;
@@ -510,7 +578,7 @@ void forward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>& 
 #pragma omp for schedule(dynamic, 1)
     for (int t = 0; t < gr.tiles(); ++t) {
       const int n = offsets[t + 1] - offsets[t];
-      tl.build(p, ranks.data() + offsets[t], n, a.order, a.base_vals, a.feat_vals, a.D,
+      tl.build(p, ranks + offsets[t], n, a.order, a.base_vals, a.feat_vals, a.D,
                t % gr.tiles_x, t / gr.tiles_x);
       for_sub_blocks(t, gr, [&](int s, int x0, int y0) {
         const Lanes<S> ln(x0, y0, gr);
@@ -552,7 +620,7 @@ inline void add_lane_sums(const S (&sums)[NG + NB][SBP], S* acc) {
   for (int j = 0; j < NG + NB; ++j) acc[j] += lane_sum(sums[j]);
 }
 
-#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+#if defined(__AVX512F__) && (defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12))
 // float: the 11 sums at once, by a transposing tree (16 vectors -> 8 -> 4 -> 2 -> 1,
 // each step adding the two halves of interleaved pairs): lane j of the result is the
 // sum of sums[j], for about 4 shuffles per sum instead of a reduction each.
@@ -585,6 +653,27 @@ inline void add_lane_sums<float>(const float (&sums)[NG + NB][SBP], float* acc) 
 }
 #endif
 
+#if defined(__AVX2__) && !defined(__AVX512F__)
+// float with AVX2: the halves of each sum added, then 8 sums at a time by horizontal adds.
+template <>
+inline void add_lane_sums<float>(const float (&sums)[NG + NB][SBP], float* acc) {
+  constexpr int NS = NG + NB;
+  __m256 h[16];
+  for (int j = 0; j < 16; ++j)
+    h[j] = j < NS ? _mm256_add_ps(_mm256_loadu_ps(sums[j]), _mm256_loadu_ps(sums[j] + 8))
+                  : _mm256_setzero_ps();
+  for (int b = 0; b < NS; b += 8) {
+    const __m256 t0 = _mm256_hadd_ps(_mm256_hadd_ps(h[b], h[b + 1]), _mm256_hadd_ps(h[b + 2], h[b + 3]));
+    const __m256 t1 = _mm256_hadd_ps(_mm256_hadd_ps(h[b + 4], h[b + 5]), _mm256_hadd_ps(h[b + 6], h[b + 7]));
+    const __m256 r = _mm256_add_ps(_mm256_permute2f128_ps(t0, t1, 0x20),
+                                   _mm256_permute2f128_ps(t0, t1, 0x31));
+    float out[8];
+    _mm256_storeu_ps(out, r);
+    for (int j = 0; j < 8 && b + j < NS; ++j) acc[b + j] += out[j];
+  }
+}
+#endif
+
 // gt[d, p] = rows[p][d] for the 16 rows of length D.
 template <typename S>
 inline void transpose_rows(const S* const rows[SBP], int D, S* gt) {
@@ -592,7 +681,7 @@ inline void transpose_rows(const S* const rows[SBP], int D, S* gt) {
     for (int d = 0; d < D; ++d) gt[size_t(d) * SBP + p] = rows[p][d];
 }
 
-#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+#if defined(__AVX512F__) && (defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12))
 // float: 16x16 blocks transposed in registers (4 interleaving stages, as add_lane_sums).
 template <>
 inline void transpose_rows<float>(const float* const rows[SBP], int D, float* gt) {
@@ -683,17 +772,46 @@ inline void feature_dots(const S* f, const S* gt, int D, S out[SBP]) {
 // group of 4 lanes that the row reaches (lanes without a feature row read zeros).
 inline void feature_grads_f64(const LaneGrads<float>& lg, uint32_t take, const float* w,
                               float* df) {
-  constexpr int V = 64 / 16;
-  vf16 acc[V] = {};
+  constexpr int V = 64 / VL;
+  vfN acc[V] = {};
   for (int q = 0; q < SBP / 4; ++q) {
     if (!((take >> (4 * q)) & 15)) continue;
     for (int j = 4 * q; j < 4 * q + 4; ++j) {
       const float wj = w[j];
       const float* g = lg.gf[j];
-      for (int k = 0; k < V; ++k) acc[k] += wj * load16(g + 16 * k);
+      for (int k = 0; k < V; ++k) acc[k] += wj * loadN(g + VL * k);
     }
   }
-  for (int k = 0; k < V; ++k) store16(df + 16 * k, load16(df + 16 * k) + acc[k]);
+  for (int k = 0; k < V; ++k) storeN(df + VL * k, loadN(df + VL * k) + acc[k]);
+}
+
+// float: the per-lane sums of one row of backward_sub_block (the loop of its generic
+// path) in native vectors: lane gradients of the 6 parameters and the 5 base channels,
+// and the suffix update.
+inline void row_sums_f(const float* w, const float* al, const float* g, uint32_t take,
+                       const Packed<float>& e, const Lanes<float>& ln,
+                       const LaneGrads<float>& lg, float* suffix,
+                       float (&sums)[NG + NB][SBP]) {
+  for (int k = 0; k < NV; ++k) {
+    const int o = k * VL;
+    viN bit;
+    for (int p = 0; p < VL; ++p) bit[p] = int32_t(1) << (o + p);
+    const vfN wk = loadN(w + o), ak = loadN(al + o), gk = loadN(g + o);
+    // d L / d log(alpha); zero where the 0.99 clamp is active (as composite.py)
+    const viN use = (((viN{} + int32_t(take)) & bit) != 0) & (ak != float(ALPHA_MAX));
+    const vfN wg = wk * gk;
+    const vfN sk = loadN(suffix + o);
+    const vfN dla = use ? wg - ak / (1.0f - ak) * sk : vfN{};
+    storeN(suffix + o, sk + wg);
+    const vfN dx = loadN(ln.px + o) - e.mx, dy = loadN(ln.py + o) - e.my;
+    storeN(sums[0] + o, dla * (e.a * dx + e.b * dy));
+    storeN(sums[1] + o, dla * (e.b * dx + e.c * dy));
+    storeN(sums[2] + o, -0.5f * dla * dx * dx);
+    storeN(sums[3] + o, -dla * dx * dy);
+    storeN(sums[4] + o, -0.5f * dla * dy * dy);
+    storeN(sums[5] + o, dla);
+    for (int c = 0; c < NB; ++c) storeN(sums[NG + c] + o, wk * loadN(lg.gb[c] + o));
+  }
 }
 
 // Backward of one sub-block: its rows in reverse (back to front), vectorised over the
@@ -732,6 +850,9 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
     }
     const Packed<S>& e = tl.g[l];
     S sums[NG + NB][SBP];
+    if constexpr (std::is_same<S, float>::value) {
+      row_sums_f(w, al, g, take, e, ln, lg, suffix, sums);
+    } else {
 #pragma omp simd
     for (int p = 0; p < SBP; ++p) {
       const S wg = w[p] * g[p];
@@ -747,6 +868,7 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
       sums[4][p] = S(-0.5) * dla * dy * dy;
       sums[5][p] = dla;
       for (int c = 0; c < NB; ++c) sums[NG + c][p] = w[p] * lg.gb[c][p];
+    }
     }
     S* acc = local + int64_t(l) * a.stride;
     add_lane_sums(sums, acc);
@@ -766,16 +888,31 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
   }
 }
 
+// Gradient sums of one backward pass, each thread its own: rank-indexed rows of the NG +
+// NB parameter sums (`small` [threads, M, NG + NB]); the D feature sums of thread 0 go
+// straight into d feat_vals (rows by Gaussian), those of thread k > 0 into rank-indexed
+// rows (`featbuf` [threads - 1, M, D]). Each thread zeroes its own part. Returns the
+// team size.
 template <typename S, int DC>
-void backward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>& offsets,
-                    const std::vector<int32_t>& ranks, const Grid& gr, const BwdArgs<S>& a,
-                    std::vector<std::vector<S>>& bufs) {
-  const int64_t m = int64_t(p.size());
+int backward_tiles(const Packed<S>* p, int64_t m, const int32_t* offsets, const int32_t* ranks,
+                   const Grid& gr, const BwdArgs<S>& a, S* small, S* featbuf, S* dfeat,
+                   int64_t n_all) {
+  constexpr int NS = NG + NB;
+  const int D = a.D;
+  int team = 1;
 #pragma omp parallel
   {
     const int tid = omp_get_thread_num();
-    std::vector<S>& buf = bufs[tid];
-    buf.assign(m * a.stride, S(0));
+    if (tid == 0) team = omp_get_num_threads();
+    S* sm = small + int64_t(tid) * m * NS;
+    std::memset(sm, 0, size_t(m) * NS * sizeof(S));
+    S* fb = nullptr;
+    if (D > 0 && tid == 0) std::memset(dfeat, 0, size_t(n_all) * D * sizeof(S));
+    if (D > 0 && tid > 0) {
+      fb = featbuf + int64_t(tid - 1) * m * D;
+      std::memset(fb, 0, size_t(m) * D * sizeof(S));
+    }
+    auto feat_row = [&](int32_t r) { return fb ? fb + int64_t(r) * D : dfeat + a.order[r] * D; };
     TileLists<S> tl;
     Rows<S> rw;
     LaneGrads<S> lg;
@@ -784,8 +921,8 @@ void backward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>&
     for (int t = 0; t < gr.tiles(); ++t) {
       const int n = offsets[t + 1] - offsets[t];
       if (n == 0) continue;
-      const int32_t* rk = ranks.data() + offsets[t];
-      tl.build(p, rk, n, a.order, a.base_vals, a.feat_vals, a.D, t % gr.tiles_x,
+      const int32_t* rk = ranks + offsets[t];
+      tl.build(p, rk, n, a.order, a.base_vals, a.feat_vals, D, t % gr.tiles_x,
                t / gr.tiles_x);
       local.assign(int64_t(n) * a.stride, S(0));
       for_sub_blocks(t, gr, [&](int s, int x0, int y0) {
@@ -796,17 +933,24 @@ void backward_tiles(const std::vector<Packed<S>>& p, const std::vector<int32_t>&
         backward_sub_block<S, DC>(tl, rw, ln, lg, a, local.data());
       });
       for (int l = 0; l < n; ++l) {
-        if (l + 4 < n) {  // scattered ranks: prefetch the destination row
-          const char* nx = reinterpret_cast<const char*>(buf.data() + int64_t(rk[l + 4]) * a.stride);
-          for (size_t o = 0; o < a.stride * sizeof(S); o += 64) __builtin_prefetch(nx + o, 1);
+        if (l + 4 < n) {  // scattered ranks: prefetch the destination rows
+          __builtin_prefetch(sm + int64_t(rk[l + 4]) * NS, 1);
+          if (D > 0) {
+            const char* nx = reinterpret_cast<const char*>(feat_row(rk[l + 4]));
+            for (size_t o = 0; o < D * sizeof(S); o += 64) __builtin_prefetch(nx + o, 1);
+          }
         }
         const S* src = local.data() + int64_t(l) * a.stride;
-        S* dst = buf.data() + int64_t(rk[l]) * a.stride;
+        S* dst = sm + int64_t(rk[l]) * NS;
+        for (int j = 0; j < NS; ++j) dst[j] += src[j];
+        if (D == 0) continue;
+        S* df = feat_row(rk[l]);
 #pragma omp simd
-        for (int j = 0; j < a.stride; ++j) dst[j] += src[j];
+        for (int d = 0; d < D; ++d) df[d] += src[NS + d];
       }
     }
   }
+  return team;
 }
 
 // Large outputs (a 640x480x64 float feature image is 79 MB) from a small pool of reused
@@ -911,17 +1055,37 @@ Inputs make_inputs(const std::vector<torch::Tensor>& v, int64_t width, int64_t h
   return in;
 }
 
-// Binning shared by both passes: the packed Gaussians (by rank), tile offsets and lists.
+// Binning shared by both passes: the packed Gaussians (by rank, [M, 9]), tile offsets
+// [tiles + 1] and lists (int32). The forward returns them and the backward takes them
+// back (the autograd function keeps them), so that a training step bins once.
 template <typename S>
 struct Binned {
-  std::vector<Packed<S>> p;
-  std::vector<int32_t> offsets, ranks;
-  Binned(const Inputs& in, const Grid& gr) {
-    const int64_t m = in.order.numel();
-    p = pack<S>(in.means2d.data_ptr<S>(), in.conics.data_ptr<S>(), in.opac.data_ptr<S>(),
-                in.order.data_ptr<int64_t>(), m);
-    bin<S>(p, in.radii.data_ptr<S>(), gr, offsets, ranks);
+  torch::Tensor packed, offsets, ranks;
+  int64_t m = 0;
+  Binned(const Inputs& in, const Grid& gr, const std::vector<torch::Tensor>& saved = {}) {
+    m = in.order.numel();
+    if (saved.size() == 3) {
+      packed = saved[0];
+      offsets = saved[1];
+      ranks = saved[2];
+      check(packed, "packed", in.means2d.scalar_type());
+      check(offsets, "offsets", torch::kInt);
+      check(ranks, "ranks", torch::kInt);
+      TORCH_CHECK(packed.dim() == 2 && packed.size(0) == m && packed.size(1) == 9 &&
+                      offsets.numel() == gr.tiles() + 1 &&
+                      ranks.numel() == offsets.data_ptr<int32_t>()[gr.tiles()],
+                  "saved binning does not match these inputs");
+      return;
+    }
+    TORCH_CHECK(saved.empty(), "expected the 3 tensors of the forward's binning, or none");
+    packed = torch::empty({m, 9}, in.means2d.options());
+    pack<S>(in.means2d.data_ptr<S>(), in.conics.data_ptr<S>(), in.opac.data_ptr<S>(),
+            in.order.data_ptr<int64_t>(), m, reinterpret_cast<Packed<S>*>(packed.data_ptr<S>()));
+    std::tie(offsets, ranks) = bin<S>(p(), m, in.radii.data_ptr<S>(), gr);
   }
+  const Packed<S>* p() const { return reinterpret_cast<const Packed<S>*>(packed.data_ptr<S>()); }
+  const int32_t* off() const { return offsets.data_ptr<int32_t>(); }
+  const int32_t* rk() const { return ranks.data_ptr<int32_t>(); }
 };
 
 template <typename S, int DC>
@@ -932,14 +1096,17 @@ void run_forward(const Inputs& in, const Grid& gr, std::vector<torch::Tensor>& o
                in.pixel_slot.numel() ? in.pixel_slot.data_ptr<int32_t>() : nullptr,
                out[0].data_ptr<S>(), out[1].data_ptr<S>(), out[2].data_ptr<S>(),
                out[3].data_ptr<S>(), int(in.feat_vals.size(1))};
-  forward_tiles<S, DC>(bn.p, bn.offsets, bn.ranks, gr, a);
+  forward_tiles<S, DC>(bn.p(), bn.off(), bn.rk(), gr,
+                       a);
+  out.insert(out.end(), {bn.packed, bn.offsets, bn.ranks});
 }
 
 // Forward. tensors: means2d [N,2], conics [N,3], opacities [N], base_vals [N,5],
 // feat_vals [N,D], order [M] (listed Gaussians, front to back), radii [M] (of order, in
 // the Gaussians' dtype), pixel_slot [H*W] int32 or empty. feat_rows: rows of the
 // feature output (H*W when pixel_slot is empty; D == 0: no features).
-// Returns rgb [H,W,3], dsum [H,W], alpha [H,W], features [feat_rows, D].
+// Returns rgb [H,W,3], dsum [H,W], alpha [H,W], features [feat_rows, D], and the binning
+// for the backward: packed [M,9], offsets [tiles+1], ranks [pairs] (see Binned).
 std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& tensors, int64_t width,
                                    int64_t height, int64_t feat_rows) {
   Inputs in = make_inputs(tensors, width, height);
@@ -954,7 +1121,11 @@ std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& tensors, in
   };
   std::vector<torch::Tensor> out{alloc({height, width, 3}), alloc({height, width}),
                                  alloc({height, width}), alloc({feat_rows, D})};
-  if (!any) return out;
+  if (!any) {
+    out.insert(out.end(), {torch::empty({0, 9}, opt), torch::zeros({gr.tiles() + 1}, torch::kInt),
+                           torch::empty({0}, torch::kInt)});
+    return out;
+  }
   AT_DISPATCH_FLOATING_TYPES(in.means2d.scalar_type(), "gsplatloc_forward", [&] {
     if (D == 64)
       run_forward<scalar_t, 64>(in, gr, out);
@@ -966,66 +1137,86 @@ std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& tensors, in
 
 template <typename S, int DC>
 void run_backward(const Inputs& in, const Grid& gr, const torch::Tensor& g_base,
-                  const torch::Tensor& g_feat, std::vector<torch::Tensor>& out) {
-  Binned<S> bn(in, gr);
+                  const torch::Tensor& g_feat, const std::vector<torch::Tensor>& saved,
+                  std::vector<torch::Tensor>& out) {
+  Binned<S> bn(in, gr, saved);
   const int D = int(in.feat_vals.size(1));
   BwdArgs<S> a{in.base_vals.data_ptr<S>(), in.feat_vals.data_ptr<S>(),
                in.order.data_ptr<int64_t>(),
                in.pixel_slot.numel() ? in.pixel_slot.data_ptr<int32_t>() : nullptr,
                g_base.data_ptr<S>(), g_feat.numel() ? g_feat.data_ptr<S>() : nullptr, D,
                NG + NB + D};
-  std::vector<std::vector<S>> bufs(omp_get_max_threads());
-  backward_tiles<S, DC>(bn.p, bn.offsets, bn.ranks, gr, a, bufs);
-  const int64_t m = in.order.numel();
+  constexpr int NS = NG + NB;
+  const int64_t m = bn.m;
+  const int nt = omp_get_max_threads();
+  auto opt = in.means2d.options();
+  // large and reused call after call: from the block pool (no page faults)
+  torch::Tensor small = pooled_empty({nt, m, NS}, opt);
+  torch::Tensor featbuf = pooled_empty({D > 0 ? nt - 1 : 0, m, D}, opt);
+  S* dfeat = out[4].data_ptr<S>();
+  const int team = backward_tiles<S, DC>(bn.p(), m, bn.off(),
+                                         bn.rk(), gr, a,
+                                         small.data_ptr<S>(), featbuf.data_ptr<S>(), dfeat,
+                                         in.feat_vals.size(0));
   const int64_t* order = in.order.data_ptr<int64_t>();
+  const Packed<S>* p = bn.p();
+  const S* sm = small.data_ptr<S>();
+  const S* fb = featbuf.data_ptr<S>();
   S* dm = out[0].data_ptr<S>();
   S* dcn = out[1].data_ptr<S>();
   S* dop = out[2].data_ptr<S>();
   S* dbase = out[3].data_ptr<S>();
-  S* dfeat = out[4].data_ptr<S>();
-  const int nt = int(bufs.size());
 #pragma omp parallel for schedule(static)
   for (int64_t r = 0; r < m; ++r) {
     const int64_t g = order[r];
-    S row[NG + NB];
-    for (int j = 0; j < NG + NB; ++j) row[j] = 0;
-    S* df = dfeat + int64_t(D) * g;
-    for (int t = 0; t < nt; ++t) {
-      if (bufs[t].empty()) continue;
-      const S* src = bufs[t].data() + r * a.stride;
-      for (int j = 0; j < NG + NB; ++j) row[j] += src[j];
+    S row[NS];
+    for (int j = 0; j < NS; ++j) row[j] = 0;
+    for (int t = 0; t < team; ++t) {
+      const S* src = sm + (int64_t(t) * m + r) * NS;
+      for (int j = 0; j < NS; ++j) row[j] += src[j];
+    }
+    if (D > 0) {  // thread 0's sums are in place; add the others' in thread order
+      S* df = dfeat + int64_t(D) * g;
+      for (int t = 1; t < team; ++t) {
+        const S* src = fb + (int64_t(t - 1) * m + r) * D;
 #pragma omp simd
-      for (int d = 0; d < D; ++d) df[d] += src[NG + NB + d];
+        for (int d = 0; d < D; ++d) df[d] += src[d];
+      }
     }
     dm[2 * g] = row[0];
     dm[2 * g + 1] = row[1];
     for (int j = 0; j < 3; ++j) dcn[3 * g + j] = row[2 + j];
-    dop[g] = row[5] / std::max(bn.p[r].o, S(ALPHA_MIN));
+    dop[g] = row[5] / std::max(p[r].o, S(ALPHA_MIN));
     for (int j = 0; j < NB; ++j) dbase[NB * g + j] = row[NG + j];
   }
 }
 
-// Backward. tensors as forward; g_base [H*W,5]; g_feat [feat_rows, D] or empty.
+// Backward. tensors as forward; g_base [H*W,5]; g_feat [feat_rows, D] or empty; saved:
+// the forward's binning (packed, offsets, ranks) or empty (binned again).
 // Returns d means2d [N,2], d conics [N,3], d opacities [N], d base_vals [N,5],
 // d feat_vals [N,D] (zero for Gaussians not in `order`).
 std::vector<torch::Tensor> backward(const std::vector<torch::Tensor>& tensors, int64_t width,
                                     int64_t height, const torch::Tensor& g_base,
-                                    const torch::Tensor& g_feat) {
+                                    const torch::Tensor& g_feat,
+                                    const std::vector<torch::Tensor>& saved) {
   Inputs in = make_inputs(tensors, width, height);
   Grid gr(in.width, in.height);
   check(g_base, "g_base", in.means2d.scalar_type());
   if (g_feat.numel()) check(g_feat, "g_feat", in.means2d.scalar_type());
   auto zeros_like = [](const torch::Tensor& t) { return pooled_zeros(t.sizes(), t.options()); };
+  const bool any = in.order.numel() > 0;
+  // d feat_vals: zeroed inside the pass (in parallel) when there is one
   std::vector<torch::Tensor> out{zeros_like(in.means2d), zeros_like(in.conics),
                                  zeros_like(in.opac), zeros_like(in.base_vals),
-                                 zeros_like(in.feat_vals)};
-  if (in.order.numel() == 0) return out;
+                                 any ? pooled_empty(in.feat_vals.sizes(), in.feat_vals.options())
+                                     : zeros_like(in.feat_vals)};
+  if (!any) return out;
   const int64_t D = in.feat_vals.size(1);
   AT_DISPATCH_FLOATING_TYPES(in.means2d.scalar_type(), "gsplatloc_backward", [&] {
     if (D == 64)
-      run_backward<scalar_t, 64>(in, gr, g_base, g_feat, out);
+      run_backward<scalar_t, 64>(in, gr, g_base, g_feat, saved, out);
     else
-      run_backward<scalar_t, 0>(in, gr, g_base, g_feat, out);
+      run_backward<scalar_t, 0>(in, gr, g_base, g_feat, saved, out);
   });
   return out;
 }
@@ -1102,7 +1293,8 @@ torch::Tensor tile_counts(const std::vector<torch::Tensor>& tensors, int64_t wid
   AT_DISPATCH_FLOATING_TYPES(in.means2d.scalar_type(), "gsplatloc_tile_counts", [&] {
     Binned<scalar_t> bn(in, gr);
     int64_t* r = res.data_ptr<int64_t>();
-    for (int t = 0; t < gr.tiles(); ++t) r[t] = bn.offsets[t + 1] - bn.offsets[t];
+    const int32_t* off = bn.off();
+    for (int t = 0; t < gr.tiles(); ++t) r[t] = off[t + 1] - off[t];
   });
   return res;
 }
