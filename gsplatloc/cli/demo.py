@@ -20,6 +20,8 @@ from ..util import to_jsonable
 
 #: the demo's CPU settings: the whole demo in under 5 minutes on a 2-core machine
 DEMO_CPU = dict(iterations=2000, max_side=320, feature_max_side=640, max_gaussians=60_000)
+#: queries (evenly spaced) of the accuracy-vs-iteration figure's Adam curve
+ADAM_CURVE_QUERIES = 8
 
 
 def _stage(msg: str, t0: float) -> float:
@@ -115,8 +117,12 @@ def _demo_figures(loc, scene, gm, report: dict, results: dict, out: Path, adam_c
     curves = {"base (Gauss-Newton)": figures.curves_from_histories(
         frames, starts, [r.diagnostics.get("warp_history", []) for r in base])}
     if adam_curve:
-        curves["adam (paper, lr 1e-3)"] = figures.curves_from_histories(frames, starts,
-                                                                        _adam_histories(loc, frames, base))
+        # the paper's Adam runs 250 iterations per query (on 2 cores ~2 s each): on an
+        # evenly spaced subset of at most ADAM_CURVE_QUERIES queries
+        pick = sorted(set(np.linspace(0, len(frames) - 1, min(ADAM_CURVE_QUERIES, len(frames))).round().astype(int)))
+        fr, br = [frames[i] for i in pick], [base[i] for i in pick]
+        label = "adam (paper, lr 1e-3)" + (f"; {len(pick)} of {len(frames)} queries" if len(pick) < len(frames) else "")
+        curves[label] = figures.curves_from_histories(fr, [starts[i] for i in pick], _adam_histories(loc, fr, br))
     figs["accuracy_vs_iteration"] = figures.accuracy_vs_iteration(curves, out / "accuracy_vs_iteration.png",
                                                                   scene.name)
     figs["warp_refinement"] = _warp_figure(loc, frames, base, out / "warp_refinement.png")
