@@ -722,6 +722,37 @@ inline void transpose_rows<float>(const float* const rows[SBP], int D, float* gt
 }
 #endif
 
+#if defined(__AVX2__) && !defined(__AVX512F__)
+// float with AVX2: 8x8 blocks transposed in registers (unpack, shuffle, lane permute).
+template <>
+inline void transpose_rows<float>(const float* const rows[SBP], int D, float* gt) {
+  int d0 = 0;
+  for (; d0 + 8 <= D; d0 += 8)
+    for (int p0 = 0; p0 < SBP; p0 += 8) {
+      __m256 r[8];
+      for (int i = 0; i < 8; ++i) r[i] = _mm256_loadu_ps(rows[p0 + i] + d0);
+      __m256 t[8];
+      for (int i = 0; i < 8; i += 2) {
+        t[i] = _mm256_unpacklo_ps(r[i], r[i + 1]);
+        t[i + 1] = _mm256_unpackhi_ps(r[i], r[i + 1]);
+      }
+      __m256 u[8];
+      for (int i = 0; i < 8; i += 4)
+        for (int j = 0; j < 2; ++j) {
+          u[i + 2 * j] = _mm256_shuffle_ps(t[i + j], t[i + j + 2], _MM_SHUFFLE(1, 0, 1, 0));
+          u[i + 2 * j + 1] = _mm256_shuffle_ps(t[i + j], t[i + j + 2], _MM_SHUFFLE(3, 2, 3, 2));
+        }
+      // u[0..3]: columns 0,1,2,3 (and 4..7 in the high halves) of rows 0-3; u[4..7]: rows 4-7
+      for (int j = 0; j < 4; ++j) {
+        _mm256_storeu_ps(gt + size_t(d0 + j) * SBP + p0, _mm256_permute2f128_ps(u[j], u[j + 4], 0x20));
+        _mm256_storeu_ps(gt + size_t(d0 + j + 4) * SBP + p0, _mm256_permute2f128_ps(u[j], u[j + 4], 0x31));
+      }
+    }
+  for (int p = 0; p < SBP; ++p)  // the remainder, D not a multiple of 8
+    for (int d = d0; d < D; ++d) gt[size_t(d) * SBP + p] = rows[p][d];
+}
+#endif
+
 // The output gradients of the sub-block's pixels, lane-major: the 5 base channels
 // gb[c][p] and, for the features, the rows gf[p] (zeros: none) and, where dense_dots,
 // their transpose gt[d][p] (0 where none).
