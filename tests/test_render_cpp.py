@@ -161,6 +161,36 @@ def test_large_outputs_come_from_reused_blocks(built):
     _assert_same_grads(_grads(many[1], "torch", FUSED_KEYS), _grads(many[1], "cpp", FUSED_KEYS), 1e-3)
 
 
+def test_backward_reuses_the_forward_binning(built, monkeypatch):
+    """The forward hands its binning (packed Gaussians [M,9], tile offsets, tile lists)
+    to the backward; binned again from scratch (none passed) the gradients are the same
+    bits, and a binning that does not fit the inputs is refused."""
+    ext = cpp_backend._ext()
+    calls = []
+
+    class Spy:
+        def __getattr__(self, name):
+            return getattr(ext, name)
+
+        def backward(self, *args):
+            calls.append(args)
+            return ext.backward(*args)
+
+    monkeypatch.setitem(cpp_backend._state, "ext", Spy())
+    scene = make_scene(700, 75, 41, seed=21, D=64)
+    _grads(scene, "cpp")
+    assert len(calls) == 1
+    tensors, w, h, g_base, g_feat, binning = calls[0]
+    packed, offsets, ranks = binning
+    assert packed.shape[1] == 9 and offsets.numel() == ((w + 15) // 16) * ((h + 15) // 16) + 1
+    assert ranks.numel() == int(offsets[-1]) > 0
+    reused = ext.backward(tensors, w, h, g_base, g_feat, binning)
+    again = ext.backward(tensors, w, h, g_base, g_feat, [])
+    assert all(torch.equal(a, b) for a, b in zip(reused, again))
+    with pytest.raises(RuntimeError, match="saved binning"):
+        ext.backward(tensors, w, h, g_base, g_feat, [packed, offsets, ranks[:-1].clone()])
+
+
 def test_feature_pixels_subset(built):
     W, H = 53, 38
     scene = make_scene(300, W, H, seed=8, D=64)
