@@ -59,13 +59,17 @@ def test_full_queue_is_503_with_retry_after(room_localizer, good_queries):
 def test_request_over_its_time_limit_is_504(room_localizer, good_queries):
     from gsplatloc.serve import ServeConfig, ServerThread, create_app
 
-    slow = SlowLocalizer(room_localizer, delay=1.5)
-    app = create_app(slow, ServeConfig(warmup=False, request_timeout_s=0.5))
+    # the first request is held (gate closed) past its time limit; the limit itself is
+    # generous, so that the second, unheld request is not a race against a slow machine
+    # (a Coarse query takes 0.3-0.45 s on a 2-core AVX2 CPU)
+    slow = SlowLocalizer(room_localizer)
+    slow.gate.clear()
+    app = create_app(slow, ServeConfig(warmup=False, request_timeout_s=2.0))
     files, data = form(good_queries[0], variant="coarse")
     with ServerThread(app) as srv, httpx.Client(base_url=srv.url, timeout=60.0) as c:
         r = c.post("/v1/localize", files=files, data=data)
         assert r.status_code == 504 and "timed out" in r.json()["error"], r.text
-        slow.delay = 0.0
+        slow.gate.set()
         _wait(lambda: not app.state.worker.busy)  # the abandoned job finishes (its answer is dropped)
         r = c.post("/v1/localize", files=files, data=data)
         assert r.status_code == 200 and r.json()["localized"], r.text
