@@ -119,7 +119,8 @@ def _demo_figures(loc, scene, gm, report: dict, results: dict, out: Path, adam_c
     if adam_curve:
         # the paper's Adam runs 250 iterations per query (on 2 cores ~2 s each): on an
         # evenly spaced subset of at most ADAM_CURVE_QUERIES queries
-        pick = sorted(set(np.linspace(0, len(frames) - 1, min(ADAM_CURVE_QUERIES, len(frames))).round().astype(int)))
+        # (distinct and ascending: at most len(frames) points at least 1 apart)
+        pick = np.linspace(0, len(frames) - 1, min(ADAM_CURVE_QUERIES, len(frames))).round().astype(int)
         fr, br = [frames[i] for i in pick], [base[i] for i in pick]
         label = "adam (paper, lr 1e-3)" + (f"; {len(pick)} of {len(frames)} queries" if len(pick) < len(frames) else "")
         curves[label] = figures.curves_from_histories(fr, [starts[i] for i in pick], _adam_histories(loc, fr, br))

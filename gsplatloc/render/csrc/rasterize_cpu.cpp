@@ -1087,8 +1087,7 @@ void run_forward(const Inputs& in, const Grid& gr, std::vector<torch::Tensor>& o
                in.pixel_slot.numel() ? in.pixel_slot.data_ptr<int32_t>() : nullptr,
                out[0].data_ptr<S>(), out[1].data_ptr<S>(), out[2].data_ptr<S>(),
                out[3].data_ptr<S>(), int(in.feat_vals.size(1))};
-  forward_tiles<S, DC>(bn.p(), bn.off(), bn.rk(), gr,
-                       a);
+  forward_tiles<S, DC>(bn.p(), bn.off(), bn.rk(), gr, a);
   out.insert(out.end(), {bn.packed, bn.offsets, bn.ranks});
 }
 
@@ -1145,10 +1144,8 @@ void run_backward(const Inputs& in, const Grid& gr, const torch::Tensor& g_base,
   torch::Tensor small = pooled_empty({nt, m, NS}, opt);
   torch::Tensor featbuf = pooled_empty({D > 0 ? nt - 1 : 0, m, D}, opt);
   S* dfeat = out[4].data_ptr<S>();
-  const int team = backward_tiles<S, DC>(bn.p(), m, bn.off(),
-                                         bn.rk(), gr, a,
-                                         small.data_ptr<S>(), featbuf.data_ptr<S>(), dfeat,
-                                         in.feat_vals.size(0));
+  const int team = backward_tiles<S, DC>(bn.p(), m, bn.off(), bn.rk(), gr, a, small.data_ptr<S>(),
+                                         featbuf.data_ptr<S>(), dfeat, in.feat_vals.size(0));
   const int64_t* order = in.order.data_ptr<int64_t>();
   const Packed<S>* p = bn.p();
   const S* sm = small.data_ptr<S>();
