@@ -98,7 +98,15 @@ class LocalizerConfig:
     # feature map (the paper); "auto" = landmarks when the map has them
     fine_matching: Literal["auto", "landmarks", "features"] = "auto"
     fine_top_k: int = 4096  # query keypoints for guided matching (Coarse uses the first top_k)
-    fine_radius_px: tuple = (12.0, 6.0, 4.0)  # search radius per iteration (px at 640; the last repeats)
+    # search radius per iteration (px at 640; the last repeats). The first radius must
+    # cover the start pose's error: from the room's truth moved 5 cm / 1 deg (about 20 px
+    # at 640) the earlier (12, 6, 4) matched wrong neighbours and ended 2.9 and 3.2 cm off
+    # on two of six test-room builds (single queries 10-15 cm, worse than the start);
+    # (24, 12, 4): 1.4 and 0.9 cm. Fine median cm / deg, (12, 6, 4) -> (24, 12, 4), on the
+    # AVX2 machine's 640 px maps: tum_fr3_cabinet 1.19 / 0.580 -> 1.21 / 0.541, ngp_fox
+    # 0.171 / 0.018 -> 0.171 / 0.019, demo room 0.571 / 0.129 -> 0.576 / 0.134; (24, 12,
+    # 6, 4): 1.27 / 0.648, 0.179 / 0.019, 0.527 / 0.131, one iteration more
+    fine_radius_px: tuple = (24.0, 12.0, 4.0)
     # smallest cosine of a guided match. Measured (Fine median cm / deg on maps rebuilt after
     # the compiled projection; tum_fr3_cabinet, strecha_entry-P10, ngp_fox, demo room):
     # 0.6: 1.153 / 0.521, 1.804 / 0.039, 0.227 / 0.027, 0.421 / 0.108; 0.7: 0.895 / 0.512,

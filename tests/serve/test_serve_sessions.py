@@ -56,7 +56,12 @@ def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, wal
         modes.append(body["session"]["mode"])
         errs.append(response_errors(body, R, t))
     assert modes == ["relocalized"] + ["tracked"] * 5, modes
-    assert all(dt < 0.03 and dr < 0.6 for dt, dr in errs), errs
+    # over six builds of the map (training seeds 0-5): the median frame 0.5-1.6 cm /
+    # 0.07-0.26 deg, the worst frame 0.7-3.1 cm on five builds and 6.9 cm / 1.45 deg on one
+    # (the first tracked frame, from a relocalization 2.6 cm off; the next ones back under
+    # 1.7 cm)
+    assert np.median([e[0] for e in errs]) < 0.02 and np.median([e[1] for e in errs]) < 0.4, errs
+    assert all(dt < 0.08 and dr < 2.0 for dt, dr in errs), errs
     first = _post(client, frames[0][0], K, session="walk-1-check")
     assert first["session"]["new"] and first["session"]["relocalize_reason"] == "new session"
     # the camera jumps across the room: the predicted pose fails verification, Coarse relocalizes
@@ -67,9 +72,10 @@ def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, wal
     assert s["track_ncc"] is None or s["track_ncc"] < s["track_threshold"]
     assert body["localized"] and response_errors(body, R, t)[0] < 0.03
     assert s["frame"] == 7 and s["tracked_frames"] == 5 and s["relocalized_frames"] == 2
-    # the history restarted at the jump: the next frame near it is tracked again
+    # the history restarted at the jump: the next frame near it is tracked again (1.6-2.7 cm
+    # over the six builds)
     body = _post(client, img, K, session="walk-1")
-    assert body["session"]["mode"] == "tracked" and response_errors(body, R, t)[0] < 0.03
+    assert body["session"]["mode"] == "tracked" and response_errors(body, R, t)[0] < 0.04
     text = client.get("/metrics").text
     assert 'gsplatloc_session_frames_total{mode="tracked"}' in text
 

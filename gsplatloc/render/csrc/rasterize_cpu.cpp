@@ -654,15 +654,22 @@ inline void add_lane_sums<float>(const float (&sums)[NG + NB][SBP], float* acc) 
 #endif
 
 #if defined(__AVX2__) && !defined(__AVX512F__)
-// float with AVX2: each sum in lane_sum's order (the same bits as the generic path, on
-// which the tests' trained maps were tuned), in 256- and 128-bit vectors.
+// float with AVX2: the halves of each sum added, then 8 sums at a time by horizontal adds.
 template <>
 inline void add_lane_sums<float>(const float (&sums)[NG + NB][SBP], float* acc) {
-  for (int j = 0; j < NG + NB; ++j) {
-    const __m256 h = _mm256_add_ps(_mm256_loadu_ps(sums[j]), _mm256_loadu_ps(sums[j] + 8));
-    const __m128 k = _mm_add_ps(_mm256_castps256_ps128(h), _mm256_extractf128_ps(h, 1));
-    const __m128 m = _mm_add_ps(k, _mm_movehl_ps(k, k));  // k0 + k2, k1 + k3
-    acc[j] += _mm_cvtss_f32(_mm_add_ss(m, _mm_shuffle_ps(m, m, 1)));
+  constexpr int NS = NG + NB;
+  __m256 h[16];
+  for (int j = 0; j < 16; ++j)
+    h[j] = j < NS ? _mm256_add_ps(_mm256_loadu_ps(sums[j]), _mm256_loadu_ps(sums[j] + 8))
+                  : _mm256_setzero_ps();
+  for (int b = 0; b < NS; b += 8) {
+    const __m256 t0 = _mm256_hadd_ps(_mm256_hadd_ps(h[b], h[b + 1]), _mm256_hadd_ps(h[b + 2], h[b + 3]));
+    const __m256 t1 = _mm256_hadd_ps(_mm256_hadd_ps(h[b + 4], h[b + 5]), _mm256_hadd_ps(h[b + 6], h[b + 7]));
+    const __m256 r = _mm256_add_ps(_mm256_permute2f128_ps(t0, t1, 0x20),
+                                   _mm256_permute2f128_ps(t0, t1, 0x31));
+    float out[8];
+    _mm256_storeu_ps(out, r);
+    for (int j = 0; j < 8 && b + j < NS; ++j) acc[b + j] += out[j];
   }
 }
 #endif
@@ -809,6 +816,35 @@ inline void feature_grads_f64(const LaneGrads<float>& lg, uint32_t take, const f
   for (int k = 0; k < V; ++k) storeN(df + VL * k, loadN(df + VL * k) + acc[k]);
 }
 
+// float: the per-lane sums of one row of backward_sub_block (the loop of its generic
+// path) in native vectors: lane gradients of the 6 parameters and the 5 base channels,
+// and the suffix update.
+inline void row_sums_f(const float* w, const float* al, const float* g, uint32_t take,
+                       const Packed<float>& e, const Lanes<float>& ln,
+                       const LaneGrads<float>& lg, float* suffix,
+                       float (&sums)[NG + NB][SBP]) {
+  for (int k = 0; k < NV; ++k) {
+    const int o = k * VL;
+    viN bit;
+    for (int p = 0; p < VL; ++p) bit[p] = int32_t(1) << (o + p);
+    const vfN wk = loadN(w + o), ak = loadN(al + o), gk = loadN(g + o);
+    // d L / d log(alpha); zero where the 0.99 clamp is active (as composite.py)
+    const viN use = (((viN{} + int32_t(take)) & bit) != 0) & (ak != float(ALPHA_MAX));
+    const vfN wg = wk * gk;
+    const vfN sk = loadN(suffix + o);
+    const vfN dla = use ? wg - ak / (1.0f - ak) * sk : vfN{};
+    storeN(suffix + o, sk + wg);
+    const vfN dx = loadN(ln.px + o) - e.mx, dy = loadN(ln.py + o) - e.my;
+    storeN(sums[0] + o, dla * (e.a * dx + e.b * dy));
+    storeN(sums[1] + o, dla * (e.b * dx + e.c * dy));
+    storeN(sums[2] + o, -0.5f * dla * dx * dx);
+    storeN(sums[3] + o, -dla * dx * dy);
+    storeN(sums[4] + o, -0.5f * dla * dy * dy);
+    storeN(sums[5] + o, dla);
+    for (int c = 0; c < NB; ++c) storeN(sums[NG + c] + o, wk * loadN(lg.gb[c] + o));
+  }
+}
+
 // Backward of one sub-block: its rows in reverse (back to front), vectorised over the
 // lanes, accumulating into `local` ([tile list length, stride]).
 template <typename S, int DC>
@@ -845,6 +881,9 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
     }
     const Packed<S>& e = tl.g[l];
     S sums[NG + NB][SBP];
+    if constexpr (std::is_same<S, float>::value) {
+      row_sums_f(w, al, g, take, e, ln, lg, suffix, sums);
+    } else {
 #pragma omp simd
     for (int p = 0; p < SBP; ++p) {
       const S wg = w[p] * g[p];
@@ -860,6 +899,7 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
       sums[4][p] = S(-0.5) * dla * dy * dy;
       sums[5][p] = dla;
       for (int c = 0; c < NB; ++c) sums[NG + c][p] = w[p] * lg.gb[c][p];
+    }
     }
     S* acc = local + int64_t(l) * a.stride;
     add_lane_sums(sums, acc);
