@@ -43,9 +43,9 @@ def test_base_and_fine_refine_coarse(room_report):
     assert v["base"]["median_rotation_deg"] < v["coarse"]["median_rotation_deg"]
     assert v["fine"]["median_rotation_deg"] < v["coarse"]["median_rotation_deg"]
     # centimetres / degrees on a 256x192 image of a 5 m room. Over six builds of the map
-    # (training seeds 0-5; the compiled backward with vectorised row sums; Fine's radii
-    # (24, 12, 4)): Base 0.49-2.19 cm / 0.109-0.492 deg, Fine 0.51-1.55 / 0.083-0.289,
-    # Base / Coarse at most 0.37, Fine / Coarse 0.26
+    # (benchmarks/trained_map_margins.py, training seeds 0-5; vectorised row sums in the
+    # compiled backward, Fine's radii (24, 12, 4)): Base 0.49-2.19 cm / 0.109-0.492 deg,
+    # Fine 0.51-1.55 / 0.083-0.289, Base / Coarse at most 0.37, Fine / Coarse 0.26
     assert b < 3.0 and f < 2.5, (b, f)
     assert v["base"]["median_rotation_deg"] < 0.6 and v["fine"]["median_rotation_deg"] < 0.45
     # 2 cm / 2 deg recall: 4-6 of 6 on most builds, 3 of 6 on the worst of eight builds that

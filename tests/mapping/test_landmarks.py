@@ -101,11 +101,11 @@ def test_coarse_with_landmarks_recovers_the_poses(room_map, room_scene, landmark
     tl = np.median([e[0] for e in el])
     rl = np.median([e[1] for e in el])
     tg = np.median([e[0] for e in eg])
-    # measured over six builds of this short map (training seeds 0-5): landmarks 4.2-7.4 cm
-    # / 0.74-1.46 deg, Gaussians 5.5-8.8 cm, landmarks / Gaussians 0.49-1.18. On this map
-    # the two are close (one seed's landmarks 6.5 vs 5.5 cm; their gain is on the real
-    # scenes, README), so this checks that the landmarks localize at the Gaussians' level,
-    # not that they beat them here.
+    # measured over six builds of this short map (benchmarks/trained_map_margins.py, seeds
+    # 0-5): landmarks 4.2-7.4 cm / 0.74-1.46 deg, Gaussians 5.5-8.8 cm, landmarks /
+    # Gaussians 0.49-1.18. On this map the two are close (one seed's landmarks 6.5 vs 5.5
+    # cm; their gain is on the real scenes, README), so this checks that the landmarks
+    # localize at the Gaussians' level, not that they beat them here.
     assert tl < 0.10 and rl < 2.0, (tl, rl)
     assert tl < 1.4 * tg, (tl, tg)
 
