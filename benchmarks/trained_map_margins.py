@@ -104,10 +104,11 @@ def session_walk(loc, scene) -> dict:
 
     with ServerThread(create_app(loc, ServeConfig(warmup=False))) as srv, \
             httpx.Client(base_url=srv.url, timeout=60.0) as c:
-        modes, errs = [], []
+        modes, errs, ncc = [], [], []
         for img, R, t in frames:
             b = post(c, img)
             modes.append(b["session"]["mode"])
+            ncc.append([b["session"].get("track_ncc"), b["session"].get("track_threshold")])
             errs.append(response_errors(b, R, t) if b["localized"] else (float("inf"), float("inf")))
         after = []
         if jump is not None:
@@ -116,7 +117,7 @@ def session_walk(loc, scene) -> dict:
                 after.append(response_errors(b, jump.R, jump.t)[0] if b["localized"] else float("inf"))
     return {"good_queries": len(good), "modes": modes, "median_m": _median(errs, 0), "median_deg": _median(errs, 1),
             "worst_m": max(e[0] for e in errs), "worst_deg": max(e[1] for e in errs),
-            "per_frame": [[round(a, 4), round(b, 3)] for a, b in errs], "jump_m": after}
+            "per_frame": [[round(a, 4), round(b, 3)] for a, b in errs], "track_ncc_threshold": ncc, "jump_m": after}
 
 
 def main() -> None:
