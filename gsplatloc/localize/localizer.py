@@ -101,7 +101,7 @@ class LocalizerConfig:
     # search radius per iteration (px at 640; the last repeats). The first radius must
     # cover the start pose's error: from the room's truth moved 5 cm / 1 deg (about 20 px
     # at 640) the earlier (12, 6, 4) matched wrong neighbours and ended 2.9 and 3.2 cm off
-    # on two of six test-room builds (single queries 10-15 cm, worse than the start);
+    # on two of five test-room builds (single queries 10-15 cm, worse than the start);
     # (24, 12, 4): 1.4 and 0.9 cm. Fine median cm / deg, (12, 6, 4) -> (24, 12, 4), on the
     # AVX2 machine's 640 px maps: tum_fr3_cabinet 1.19 / 0.580 -> 1.21 / 0.541, ngp_fox
     # 0.171 / 0.018 -> 0.171 / 0.019, demo room 0.571 / 0.129 -> 0.576 / 0.134; (24, 12,

@@ -101,7 +101,7 @@ def test_fine_against_landmarks_refines_a_perturbed_pose(room_map, room_scene):
     # measured (5 cm / 1 deg start, median over the 6 queries) over six builds of this map
     # (benchmarks/trained_map_margins.py, seeds 0-5): auto 0.47-1.43 cm / 0.083-0.289 deg,
     # features 0.64-1.06 cm / 0.107-0.193 deg. With Fine's earlier radii (12, 6, 4) px,
-    # smaller than the start's ~20 px error, auto ended 2.9 and 3.2 cm off on two of them
+    # smaller than the start's ~20 px error, auto ended 2.9 and 3.2 cm off on two of five
     for name, e in errs.items():
         t, rot = np.median([x[0] for x in e]), np.median([x[1] for x in e])
         assert t < 0.025 and rot < 0.4, (name, t, rot)
