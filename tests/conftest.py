@@ -2,6 +2,8 @@
 per test session (mapping and localization tests both use it)."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -23,9 +25,10 @@ def room_map(room_scene, tmp_path_factory):
     """(GaussianMap, map folder) after a short training run on the room."""
     from gsplatloc.mapping import TrainConfig, build_map
 
-    torch.manual_seed(0)
+    seed = int(os.environ.get("GSPLATLOC_TEST_SEED", "0"))  # another build of the map: limits hold over seeds 0-5
+    torch.manual_seed(seed)
     out = tmp_path_factory.mktemp("map") / "m"
-    gm = build_map(room_scene, TrainConfig(**TRAIN), out=out, progress=False)
+    gm = build_map(room_scene, TrainConfig(**TRAIN, seed=seed), out=out, progress=False)
     return gm, out
 
 
