@@ -50,6 +50,26 @@ def test_import_builds_nothing():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
+def test_checkouts_of_the_same_code_share_one_build(tmp_path):
+    """The build folder is named by the sources' content and the sources are compiled
+    from copies inside it, so another checkout of the same code reuses the build (ninja
+    sees the same paths, untouched files), and other code gets another folder."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        d.mkdir()
+        (d / "k.cpp").write_text("int f() { return 1; }\n")
+    name_a, dir_a = cpp_backend._build_dir([a / "k.cpp"])
+    name_b, dir_b = cpp_backend._build_dir([b / "k.cpp"])
+    assert name_a == name_b and dir_a == dir_b
+    (staged,) = cpp_backend._staged_sources([a / "k.cpp"], tmp_path / name_a)
+    assert staged.parent == tmp_path / name_a / "src" and staged.read_text() == (a / "k.cpp").read_text()
+    stamp = staged.stat().st_mtime_ns
+    assert cpp_backend._staged_sources([b / "k.cpp"], tmp_path / name_a) == [staged]
+    assert staged.stat().st_mtime_ns == stamp  # not rewritten: no rebuild
+    (b / "k.cpp").write_text("int f() { return 2; }\n")
+    assert cpp_backend._build_dir([b / "k.cpp"])[0] != name_a
+
+
 @pytest.fixture()
 def built():
     ok, why = cpp_backend.cpp_status()

@@ -21,7 +21,9 @@ a C++ compiler with OpenMP; ~30-60 s, once per machine) into
 ``~/.cache/gsplatloc/torch_extensions/`` (``GSPLATLOC_CACHE_DIR`` overrides the
 ``~/.cache/gsplatloc`` part), in a directory keyed by the sources, the flags, the
 torch version and the CPU (the code is built with ``-march=native``), so that a home
-directory shared between different machines never loads a foreign build. torch's loader
+directory shared between different machines never loads a foreign build; it compiles
+copies of the sources kept in that directory, so that checkouts of the same code share
+one build. torch's loader
 holds a file lock while it builds: concurrent first uses wait for one build. Nothing
 is built at import: :func:`cpp_status` builds/loads once per process and caches the
 answer; where that fails (no compiler, build error) it warns once (RuntimeWarning with
@@ -106,6 +108,25 @@ def _ensure_ninja_on_path() -> None:
     os.environ["PATH"] = bin_dir + os.pathsep + os.environ.get("PATH", "")
 
 
+def _staged_sources(sources: list[Path], build_dir: Path) -> list[Path]:
+    """Copies of ``sources`` inside ``build_dir``. The build folder is named by the
+    sources' content, but ninja's rules name the sources' paths: compiled from their own
+    paths, two checkouts (or installs) of the same code would rebuild each other's
+    extension (minutes) every time they alternate."""
+    staged = build_dir / "src"
+    staged.mkdir(parents=True, exist_ok=True)
+    out = []
+    for src in sources:
+        dst = staged / src.name
+        data = src.read_bytes()
+        if not dst.is_file() or dst.read_bytes() != data:
+            tmp = dst.with_name(f"{dst.name}.{os.getpid()}.tmp")
+            tmp.write_bytes(data)
+            os.replace(tmp, dst)
+        out.append(dst)
+    return out
+
+
 def load_extension(verbose: bool = False):
     """Compile (first time) and import the extension; raises on any failure."""
     from torch.utils.cpp_extension import load
@@ -115,6 +136,7 @@ def load_extension(verbose: bool = False):
     sources = [csrc / s for s in _SOURCES]
     name, build_dir = _build_dir(sources)
     build_dir.mkdir(parents=True, exist_ok=True)
+    sources = _staged_sources(sources, build_dir)
     return load(name=name, sources=[str(s) for s in sources],
                 extra_cflags=list(_CFLAGS), extra_ldflags=list(_LDFLAGS),
                 build_directory=str(build_dir), verbose=verbose)
