@@ -50,10 +50,11 @@ def test_import_builds_nothing():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def test_checkouts_of_the_same_code_share_one_build(tmp_path):
+def test_checkouts_of_the_same_code_share_one_build(tmp_path, monkeypatch):
     """The build folder is named by the sources' content and the sources are compiled
     from copies inside it, so another checkout of the same code reuses the build (ninja
-    sees the same paths, untouched files), and other code gets another folder."""
+    sees the same paths, untouched files); other code, or another torch install (another
+    virtual environment: other header paths in the commands), gets another folder."""
     a, b = tmp_path / "a", tmp_path / "b"
     for d in (a, b):
         d.mkdir()
@@ -68,6 +69,8 @@ def test_checkouts_of_the_same_code_share_one_build(tmp_path):
     assert staged.stat().st_mtime_ns == stamp  # not rewritten: no rebuild
     (b / "k.cpp").write_text("int f() { return 2; }\n")
     assert cpp_backend._build_dir([b / "k.cpp"])[0] != name_a
+    monkeypatch.setattr(cpp_backend.torch, "__file__", str(tmp_path / "venv2" / "torch" / "__init__.py"))
+    assert cpp_backend._build_dir([a / "k.cpp"])[0] != name_a
 
 
 @pytest.fixture()

@@ -21,9 +21,9 @@ a C++ compiler with OpenMP; ~30-60 s, once per machine) into
 ``~/.cache/gsplatloc/torch_extensions/`` (``GSPLATLOC_CACHE_DIR`` overrides the
 ``~/.cache/gsplatloc`` part), in a directory keyed by the sources, the flags, the
 torch version and the CPU (the code is built with ``-march=native``), so that a home
-directory shared between different machines never loads a foreign build; it compiles
-copies of the sources kept in that directory, so that checkouts of the same code share
-one build. torch's loader
+directory shared between different machines never loads a foreign build (and torch's
+install folder: each virtual environment has its own); it compiles copies of the
+sources kept in that directory, so that checkouts of the same code share one build. torch's loader
 holds a file lock while it builds: concurrent first uses wait for one build. Nothing
 is built at import: :func:`cpp_status` builds/loads once per process and caches the
 answer; where that fails (no compiler, build error) it warns once (RuntimeWarning with
@@ -86,8 +86,10 @@ def _build_dir(sources: list[Path]) -> tuple[str, Path]:
     h = hashlib.sha256()
     for src in sources:
         h.update(src.read_bytes())
-    for part in (*_CFLAGS, *_LDFLAGS, torch.__version__, platform.python_version(),
-                 _cpu_signature()):
+    # torch's folder too: the compile commands name its headers and libraries, so two
+    # virtual environments sharing one build folder would rebuild each other's extension
+    for part in (*_CFLAGS, *_LDFLAGS, torch.__version__, os.path.dirname(torch.__file__),
+                 platform.python_version(), _cpu_signature()):
         h.update(part.encode())
     name = f"gsplatloc_render_cpu_{h.hexdigest()[:16]}"
     root = Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "gsplatloc")
