@@ -80,26 +80,17 @@ def session_walk(loc, scene) -> dict:
     Base localizes within 3 cm, then a jump to another such query and one frame more."""
     import httpx
 
+    import serve_helpers
     from gsplatloc.serve import ServeConfig, ServerThread, create_app
-    from gsplatloc.synthetic import render_view, room_of_scene
-    from gsplatloc.synthetic.generate import trajectory
     from serve_helpers import form, response_errors
-    from test_serve_sessions import PER_LOOP
 
-    good = [f for f in scene.queries if _err(loc.localize(f.load_image(), f.camera.K, variant="base"), f)[0] < 0.03]
+    good = serve_helpers.base_localized_queries(loc, scene, 0.03)
     if len(good) < 2:
         return {"good_queries": len(good)}
-    seed = json.loads((scene.root / "scene.json").read_text())["seed"]
-    room = room_of_scene(scene.root)
-    poses = trajectory(room, PER_LOOP, "query", seed)
-    i = [f.name for f in scene.queries].index(good[0].name)
-    j = PER_LOOP // 6 * i + PER_LOOP // 12
-    cam = good[0].camera
-    frames = [(render_view(room, *poses[k], cam)[0], *poses[k]) for k in range(j, j + 6)]
-    jump = next((f for f in good[1:] if np.linalg.norm(f.center - good[0].center) > 0.5), None)
+    frames, K, jump = serve_helpers.session_walk(scene, good)
 
     def post(c, img):
-        files, data = form(img, cam.K, session="walk")
+        files, data = form(img, K, session="walk")
         return c.post("/v1/localize", files=files, data=data).json()
 
     with ServerThread(create_app(loc, ServeConfig(warmup=False))) as srv, \

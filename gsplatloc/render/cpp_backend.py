@@ -23,8 +23,9 @@ a C++ compiler with OpenMP; ~30-60 s, once per machine) into
 torch version and the CPU (the code is built with ``-march=native``), so that a home
 directory shared between different machines never loads a foreign build (and torch's
 install folder: each virtual environment has its own); it compiles copies of the
-sources kept in that directory, so that checkouts of the same code share one build. torch's loader
-holds a file lock while it builds: concurrent first uses wait for one build. Nothing
+sources kept in that directory, so that checkouts of the same code share one build.
+torch's loader holds a file lock while it builds: concurrent first uses wait for one
+build. Nothing
 is built at import: :func:`cpp_status` builds/loads once per process and caches the
 answer; where that fails (no compiler, build error) it warns once (RuntimeWarning with
 the cause) and ``backend="auto"`` uses the torch backend.

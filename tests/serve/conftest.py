@@ -28,12 +28,8 @@ def client(server):
 def good_queries(room_localizer, room_scene):
     """The scene's query frames that the localizer itself (no server) localizes with Base
     within 3 cm: the service is checked on those (a short-trained map may miss a few)."""
-    from serve_helpers import pose_error
+    from serve_helpers import base_localized_queries
 
-    good = []
-    for f in room_scene.queries:
-        res = room_localizer.localize(f.load_image(), f.camera.K, variant="base")
-        if res.localized and pose_error(res.R, res.t, f.R, f.t)[0] < 0.03:
-            good.append(f)
+    good = base_localized_queries(room_localizer, room_scene, 0.03)
     assert len(good) >= 3, f"only {len(good)} of {len(room_scene.queries)} queries localize directly"
     return good

@@ -46,6 +46,43 @@ def pose_error(R, t, R_gt, t_gt) -> tuple[float, float]:
     return float(np.linalg.norm(C - C_gt)), float(ang)
 
 
+#: frames per loop of the dense trajectory: 6 x an odd number, so that every scene query
+#: (6 per loop, at (i + 0.5) / 6) is one of its frames: frame 31 i + 15 is query i
+PER_LOOP = 186
+
+
+def base_localized_queries(localizer, scene, max_m: float = 0.03) -> list:
+    """The scene's query frames that ``localizer`` itself (no server) localizes with Base
+    within ``max_m`` scene units."""
+    good = []
+    for f in scene.queries:
+        res = localizer.localize(f.load_image(), f.camera.K, variant="base")
+        if res.localized and pose_error(res.R, res.t, f.R, f.t)[0] < max_m:
+            good.append(f)
+    return good
+
+
+def session_walk(scene, good: list):
+    """Frames ray-cast along the generated scene's query loop, sampled densely (about 2 cm
+    and 2 deg apart), starting at the first of ``good`` queries: ([(image, R, t)] x 6, K,
+    jump) where ``jump`` is another of them more than 0.5 m away (None: none is)."""
+    import json
+
+    from gsplatloc.synthetic import render_view, room_of_scene
+    from gsplatloc.synthetic.generate import trajectory
+
+    seed = json.loads((scene.root / "scene.json").read_text())["seed"]
+    room = room_of_scene(scene.root)
+    poses = trajectory(room, PER_LOOP, "query", seed)
+    first = good[0]
+    j = PER_LOOP // 6 * [f.name for f in scene.queries].index(first.name) + PER_LOOP // 12
+    assert np.allclose(poses[j][0], first.R, atol=1e-9) and np.allclose(poses[j][1], first.t, atol=1e-9)
+    cam = first.camera
+    frames = [(render_view(room, *poses[k], cam)[0], *poses[k]) for k in range(j, j + 6)]
+    jump = next((f for f in good[1:] if np.linalg.norm(f.center - first.center) > 0.5), None)
+    return frames, cam.K, jump
+
+
 def response_errors(body: dict, R_gt, t_gt) -> tuple[float, float]:
     """:func:`pose_error` of a localize response (whose ``center`` must match its pose)."""
     R = quat_to_rotmat(np.array(body["qvec"]))

@@ -8,12 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from serve_helpers import form, response_errors
-
-
-#: frames per loop of the dense trajectory: 6 x an odd number, so that every scene query
-#: (6 per loop, at (i + 0.5) / 6) is one of its frames: frame 31 i + 15 is query i
-PER_LOOP = 186
+from serve_helpers import form, response_errors, session_walk
 
 
 @pytest.fixture(scope="module")
@@ -21,23 +16,9 @@ def walk(room_scene, good_queries):
     """Frames ray-cast along the scene's query loop, sampled densely (about 2 cm and 2 deg
     apart), starting at a query the map localizes: ([(image, R, t)] x 6, K, jump) where
     ``jump`` is another such query more than 0.5 m away."""
-    import json
-
-    from gsplatloc.synthetic import render_view, room_of_scene
-    from gsplatloc.synthetic.generate import trajectory
-
-    seed = json.loads((room_scene.root / "scene.json").read_text())["seed"]
-    room = room_of_scene(room_scene.root)
-    poses = trajectory(room, PER_LOOP, "query", seed)
-    names = [f.name for f in room_scene.queries]
-    first = good_queries[0]
-    i = names.index(first.name)
-    j = 31 * i + 15
-    assert np.allclose(poses[j][0], first.R, atol=1e-9) and np.allclose(poses[j][1], first.t, atol=1e-9)
-    cam = first.camera
-    frames = [(render_view(room, *poses[k], cam)[0], *poses[k]) for k in range(j, j + 6)]
-    jump = next(f for f in good_queries[1:] if np.linalg.norm(f.center - first.center) > 0.5)
-    return frames, cam.K, jump
+    frames, K, jump = session_walk(room_scene, good_queries)
+    assert jump is not None, "no second query more than 0.5 m away"
+    return frames, K, jump
 
 
 def _post(client, img, K, **fields):
