@@ -18,6 +18,7 @@ Poses are world-to-camera (R [3,3], t [3]) tensors; the reference pose is (R0, t
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Literal, Optional
@@ -52,6 +53,12 @@ class WarpConfig:
     geo_weight: float = 0.01
     geo_sigma_px: float = 2.0
     geo_huber: float = 2.0  # in sigmas
+    # who evaluates a level's objective and normal equations: "cpp" = the compiled kernel
+    # (gsplatloc/localize/csrc/warp_cpu.cpp; float64 CPU tensors), "torch" = the PyTorch
+    # reference (_terms_torch), "auto" = cpp on CPU where the compiled backend loads.
+    # Same sums to float rounding; the kernel skips the per-pixel residual and Jacobian
+    # tensors: the warp of a 640 px query 0.75 -> 0.1 s (ngp_fox, 2 cores)
+    backend: Literal["auto", "torch", "cpp"] = "auto"
     adam_iterations: int = 250
     adam_lr: float = 1e-3
     record: bool = False  # keep the pose after every iteration (figures)
@@ -61,6 +68,8 @@ class WarpConfig:
                      positive=("levels", "max_pixels", "huber", "damping", "min_valid", "geo_sigma_px",
                                "geo_huber", "adam_lr", "max_depth_edge"),
                      nonnegative=("brightness_prior", "geo_weight", "adam_iterations"), unit=("min_alpha",))
+        if self.backend not in ("auto", "torch", "cpp"):
+            raise ConfigError(f"WarpConfig.backend = {self.backend!r}: expected auto, torch or cpp")
         its = tuple(self.iterations)
         if not its or any(isinstance(i, bool) or not isinstance(i, int) or i < 0 for i in its):
             raise ConfigError(f"WarpConfig.iterations = {self.iterations!r}: expected non-negative integers per level")
@@ -124,6 +133,11 @@ class _Level:
     query: torch.Tensor  # [1,C+2C,H,W]: colours then gradients
     X: torch.Tensor  # [P,3] reference-camera points
     ref: torch.Tensor  # [P,C] reference colours
+
+    @functools.cached_property
+    def query_hwc(self) -> torch.Tensor:
+        """``query`` channels last [H,W,3C], contiguous (what the compiled kernel reads)."""
+        return self.query[0].permute(1, 2, 0).contiguous()
 
 
 def _select_pixels(rgb: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, K: torch.Tensor,
@@ -239,19 +253,67 @@ def _robust(r: torch.Tensor, k: float) -> tuple[torch.Tensor, torch.Tensor]:
     return w, loss.mean()
 
 
-def _penalized(r: torch.Tensor, ok: torch.Tensor, k: float) -> float:
+def _huber(a: torch.Tensor, k: float) -> torch.Tensor:
+    """Huber loss of absolute residuals a."""
+    return torch.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))
+
+
+@dataclass
+class _Terms:
+    """One level's photometric objective at a pose: the Huber sum over the valid
+    residuals, the valid pixels and, when asked for, the sums of the normal equations
+    H = sum w J J^T [n,n] and g = sum w J r [n] (Huber weights w; not yet divided by the
+    residual count)."""
+
+    huber_sum: float
+    n_ok: int
+    H: Optional[torch.Tensor] = None
+    g: Optional[torch.Tensor] = None
+
+
+def _terms_torch(level: _Level, pose, k: float, n_par: int, jacobian: bool) -> _Terms:
+    """:class:`_Terms` from :func:`_residuals` (the reference of the compiled kernel)."""
+    r, J, ok = _residuals(level, *pose, jacobian=jacobian)
+    terms = _Terms(float(_huber(r.abs(), k).sum()), int(ok.sum()))
+    if jacobian:
+        w = _robust(r, k)[0]
+        Jm = J[..., :n_par].reshape(-1, n_par)
+        JtW = (Jm * w.reshape(-1)[:, None]).T
+        terms.H, terms.g = JtW @ Jm, JtW @ r.reshape(-1)
+    return terms
+
+
+def _terms_cpp(level: _Level, pose, k: float, n_par: int, jacobian: bool) -> _Terms:
+    """:class:`_Terms` from the compiled kernel (float64 CPU)."""
+    from ..render.cpp_backend import warp_terms
+
+    Rr, tr, ab = pose
+    H, g, huber_sum, n_ok = warp_terms(level.X, level.ref, level.query_hwc, level.K, Rr, tr, ab, k, n_par, jacobian)
+    return _Terms(huber_sum, n_ok, H if jacobian else None, g if jacobian else None)
+
+
+def _use_cpp(cfg: WarpConfig, device: torch.device, dtype: torch.dtype) -> bool:
+    """Whether levels on ``device`` in ``dtype`` are evaluated by the compiled kernel."""
+    if cfg.backend == "torch":
+        return False
+    from ..render.cpp_backend import cpp_status
+
+    if cfg.backend == "cpp":
+        if device.type != "cpu" or dtype != torch.float64:
+            raise ValueError("WarpConfig.backend='cpp' needs CPU tensors (the warp runs in float64 there)")
+        ok, why = cpp_status()
+        if not ok:
+            raise RuntimeError(why)
+        return True
+    return device.type == "cpu" and dtype == torch.float64 and cpp_status()[0]
+
+
+def _penalized(terms: _Terms, num_pixels: int, channels: int, k: float) -> float:
     """Robust mean over ALL of a level's pixels, a pixel warped out of the query counting
-    as a residual of 2k, so that poses are compared on the same pixel set."""
-    a = r.abs()
-    per = torch.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k)).sum()
-    C = r.shape[1] if r.ndim == 2 and r.shape[0] else 1
-    n_out = int((~ok).sum()) * C
-    return float((per + n_out * 1.5 * k * k) / max(ok.numel() * C, 1))
-
-
-def _score(level: _Level, Rrel, trel, ab, k: float) -> tuple[float, int]:
-    r, _, ok = _residuals(level, Rrel, trel, ab, jacobian=False)
-    return _penalized(r, ok, k), int(ok.sum())
+    as a residual of 2k (Huber 1.5 k^2 per channel), so that poses are compared on the
+    same pixel set."""
+    n_out = (num_pixels - terms.n_ok) * channels
+    return float((terms.huber_sum + n_out * 1.5 * k * k) / max(num_pixels * channels, 1))
 
 
 @dataclass
@@ -292,10 +354,11 @@ class _GNProblem:
                  query_width: int):
         self.levels, self.cfg, self.k = levels, cfg, cfg.huber
         self.n_par = 8 if cfg.affine_brightness else 6
+        X = levels[-1].X
+        self._terms = _terms_cpp if _use_cpp(cfg, X.device, X.dtype) else _terms_torch
         self.geos: list = [None] * len(levels)
         self.lam_g = 0.0
         if geo is not None and len(geo[0]) >= 6:
-            X = levels[-1].X
             Xw = torch.as_tensor(geo[0], dtype=X.dtype, device=X.device)
             Xr = Xw @ R0.to(X.dtype).T + t0.to(X.dtype)
             uv0 = torch.as_tensor(geo[1], dtype=X.dtype, device=X.device)
@@ -304,32 +367,39 @@ class _GNProblem:
                                     cfg.geo_sigma_px * level.width / REFERENCE_SIDE_PX)
             self.lam_g = cfg.geo_weight
 
-    def loss(self, li: int, Rr, tr, ab, r=None, ok=None) -> float:
-        """Objective on level ``li`` at the relative pose (residuals reused when given)."""
-        if r is None:
-            r, _, ok = _residuals(self.levels[li], Rr, tr, ab, jacobian=False)
-        value = _penalized(r, ok, self.k)
+    def terms(self, li: int, pose, jacobian: bool = True) -> _Terms:
+        """The photometric :class:`_Terms` of level ``li`` at ``pose`` = (Rrel, trel, ab)."""
+        return self._terms(self.levels[li], pose, self.k, self.n_par, jacobian)
+
+    def photometric(self, li: int, terms: _Terms) -> float:
+        """The photometric term alone (:func:`_penalized`) from level ``li``'s terms."""
+        level = self.levels[li]
+        return _penalized(terms, level.X.shape[0], level.ref.shape[1], self.k)
+
+    def loss(self, li: int, pose, terms: Optional[_Terms] = None) -> float:
+        """Objective on level ``li`` at the relative pose (its terms reused when given)."""
+        if terms is None:
+            terms = self.terms(li, pose, jacobian=False)
+        value = self.photometric(li, terms)
         if self.geos[li] is not None:
-            rg = _geo_residuals(self.geos[li], self.levels[li].K, Rr, tr, False)[0]
+            rg = _geo_residuals(self.geos[li], self.levels[li].K, pose[0], pose[1], False)[0]
             value += self.lam_g * _geo_loss(rg, self.cfg.geo_huber)
         return value
 
-    def score(self, Rr, tr, ab) -> tuple[float, int]:
+    def score(self, pose) -> tuple[float, int]:
         """(objective, valid pixels) at the finest level: how poses are compared."""
-        r, _, ok = _residuals(self.levels[-1], Rr, tr, ab, jacobian=False)
-        return self.loss(len(self.levels) - 1, Rr, tr, ab, r, ok), int(ok.sum())
+        li = len(self.levels) - 1
+        terms = self.terms(li, pose, jacobian=False)
+        return self.loss(li, pose, terms), terms.n_ok
 
-    def step(self, li: int, pose, r, J, lam: float) -> Optional[torch.Tensor]:
+    def step(self, li: int, pose, terms: _Terms, lam: float) -> Optional[torch.Tensor]:
         """LM increment [n_par] from the normal equations of the mean robust loss at
-        ``pose`` (residuals r [M,C], Jacobians J [M,C,8]); None if singular."""
-        cfg, n_par = self.cfg, self.n_par
+        ``pose`` (``terms`` with the Jacobian sums); None if singular."""
+        cfg = self.cfg
         Rc, tc, _ = pose
-        w = _robust(r, self.k)[0]
-        npix = max(self.levels[li].X.shape[0] * r.shape[1], 1)
-        Jm = J[..., :n_par].reshape(-1, n_par)
-        JtW = (Jm * w.reshape(-1)[:, None]).T
-        H = JtW @ Jm / npix
-        g = JtW @ r.reshape(-1) / npix
+        npix = max(self.levels[li].X.shape[0] * self.levels[li].ref.shape[1], 1)
+        H = terms.H / npix
+        g = terms.g / npix
         if self.geos[li] is not None:
             rg, Jg = _geo_residuals(self.geos[li], self.levels[li].K, Rc, tc)
             ag = rg.abs()
@@ -365,29 +435,29 @@ def _lm_level(prob: _GNProblem, li: int, pose, iterations: int, best: list, reco
     lam, steps, state = cfg.damping, 0, None
     for _ in range(iterations):
         if state is None:
-            r, J, ok = _residuals(levels[li], *pose)
-            if r.shape[0] < cfg.min_valid:
+            terms = prob.terms(li, pose)
+            if terms.n_ok < cfg.min_valid:
                 break
-            state = (r, J, prob.loss(li, pose[0], pose[1], pose[2], r, ok))
-        r, J, loss_c = state
-        delta = prob.step(li, pose, r, J, lam)
+            state = (terms, prob.loss(li, pose, terms))
+        terms, loss_c = state
+        delta = prob.step(li, pose, terms, lam)
         if delta is None:
             break
         cand = _apply(pose, delta, cfg.affine_brightness)
-        rn, Jn, okn = _residuals(levels[li], *cand)
+        tn = prob.terms(li, cand)
         steps += 1
-        loss_n = prob.loss(li, *cand, rn, okn) if rn.shape[0] >= cfg.min_valid else math.inf
+        loss_n = prob.loss(li, cand, tn) if tn.n_ok >= cfg.min_valid else math.inf
         if loss_n > loss_c:
             lam *= 10  # rejected step: damp more and retry from the accepted iterate
             if lam > 1e4:
                 break
             continue
         lam = max(lam / 3, 1e-8)
-        pose, state = cand, (rn, Jn, loss_n)
+        pose, state = cand, (tn, loss_n)
         if record is not None:
             record(pose)
         if is_finest:  # loss_n is the finest level's score (what prob.score computes)
-            _keep_best(best, pose, loss_n, int(okn.sum()))
+            _keep_best(best, pose, loss_n, tn.n_ok)
         if float(delta[:6].abs().max()) < 1e-7:
             break
     return pose, steps
@@ -432,7 +502,7 @@ def refine_gauss_newton(query: torch.Tensor, rgb: torch.Tensor, depth: torch.Ten
     prob = _GNProblem(levels, cfg, geo, R0, t0, query.shape[1])
     pose = (torch.eye(3, dtype=dtype, device=dev), torch.zeros(3, dtype=dtype, device=dev),
             torch.zeros(2, dtype=dtype, device=dev))
-    init_score, n_ok = prob.score(*pose)
+    init_score, n_ok = prob.score(pose)
     best = [init_score, pose, n_ok]
     history: list = []
     record = (lambda p: history.append(_compose(p[0], p[1], R0, t0))) if cfg.record else None
@@ -441,9 +511,10 @@ def refine_gauss_newton(query: torch.Tensor, rgb: torch.Tensor, depth: torch.Ten
         pose, steps = _lm_level(prob, li, pose, its, best, record)
         total += steps
         if li < len(levels) - 1:
-            _keep_best(best, pose, *prob.score(*pose))
+            _keep_best(best, pose, *prob.score(pose))
     loss_f, (Rrel, trel, ab), npx = best
-    photo = _score(finest, Rrel, trel, ab, prob.k)[0] if prob.lam_g > 0 else loss_f
+    li = len(levels) - 1
+    photo = prob.photometric(li, prob.terms(li, (Rrel, trel, ab), jacobian=False)) if prob.lam_g > 0 else loss_f
     R, t = _compose(Rrel, trel, R0, t0)
     return WarpResult(R, t, loss_f, init_score, total, npx, history, photo)
 

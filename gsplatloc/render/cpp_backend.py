@@ -12,6 +12,9 @@ Two compiled passes, each forward and backward behind one
 * tile binning and the front-to-back compositing (:func:`composite_cpp`,
   ``csrc/rasterize_cpu.cpp``; OpenMP over 16x16 tiles).
 
+The same extension carries the photometric warp's per-level sums (:func:`warp_terms`,
+``gsplatloc/localize/csrc/warp_cpu.cpp``), used by :mod:`gsplatloc.localize.warp`.
+
 Same semantics as the torch backend (:mod:`.projection`, :mod:`.sh`, :mod:`.composite`,
 :mod:`.tiles`): the outputs agree to float rounding (radii and visibility exactly, but
 for a 3-sigma radius within rounding of an integer).
@@ -46,11 +49,13 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 __all__ = ["CACHE_ENV", "FUSED_PROJECTION", "cpp_status", "composite_cpp", "load_extension",
-           "project_cpp"]
+           "project_cpp", "warp_terms"]
 
 #: environment variable: cache root (default ~/.cache/gsplatloc)
 CACHE_ENV = "GSPLATLOC_CACHE_DIR"
-_SOURCES = ("rasterize_cpu.cpp", "project_cpu.cpp")
+#: the extension's sources, relative to the package folder: the renderer's two passes and
+#: the photometric warp's per-level sums (:func:`warp_terms`)
+_SOURCES = ("render/csrc/rasterize_cpu.cpp", "render/csrc/project_cpu.cpp", "localize/csrc/warp_cpu.cpp")
 _CFLAGS = ("-O3", "-march=native", "-fopenmp")
 if platform.machine().lower() in ("x86_64", "amd64"):
     # the compositing loops run over 16 float lanes (one 4x4 pixel block): one AVX-512
@@ -135,8 +140,8 @@ def load_extension(verbose: bool = False):
     from torch.utils.cpp_extension import load
 
     _ensure_ninja_on_path()
-    csrc = Path(__file__).with_name("csrc")
-    sources = [csrc / s for s in _SOURCES]
+    package = Path(__file__).resolve().parents[1]
+    sources = [package / s for s in _SOURCES]
     name, build_dir = _build_dir(sources)
     build_dir.mkdir(parents=True, exist_ok=True)
     sources = _staged_sources(sources, build_dir)
@@ -325,3 +330,16 @@ def project_cpp(means: Tensor, quats: Tensor, scales: Tensor, colors: Tensor, vi
                                                                 cam_center, cfg)
     return Projection(means2d=m2, conics=conics, depths=depths, radii=radii,
                       visible=visible), rgb
+
+
+def warp_terms(X: Tensor, ref: Tensor, query: Tensor, K: Tensor, R: Tensor, t: Tensor, ab: Tensor,
+               huber: float, n_par: int, jacobian: bool) -> tuple[Tensor, Tensor, float, int]:
+    """One pyramid level of the photometric warp at the relative pose (R, t), compiled:
+    (H [n_par,n_par], g [n_par], Huber sum, valid pixels), the sums over the valid
+    pixels and channels of w J J^T, w J r and the Huber loss (see
+    ``gsplatloc.localize.warp._terms_torch``, the reference). Inputs float64 CPU: points
+    X [P,3] in the reference camera, their colours ref [P,C], the query's colours and
+    gradients query [H,W,3C] (channels last), K [3,3], R [3,3], t [3], (log gain, bias)
+    ab [2]; H and g are zeros without ``jacobian``."""
+    H, g, stats = _ext().warp_terms(X, ref, query, K, R, t, ab, float(huber), int(n_par), bool(jacobian))
+    return H, g, float(stats[0]), int(stats[1])

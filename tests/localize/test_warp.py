@@ -4,6 +4,7 @@ Jacobian equals autograd's in float64."""
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch.autograd.functional import jacobian
 
 from gsplatloc.data.scene import Camera
@@ -169,3 +170,71 @@ def test_reprojection_jacobian_matches_autograd():
 
     torch.testing.assert_close(residuals(torch.zeros(6, dtype=F64)), r)
     torch.testing.assert_close(J, jacobian(residuals, torch.zeros(6, dtype=F64)), rtol=1e-10, atol=1e-10)
+
+
+# ---------------------------------------------------------------------- compiled kernel vs PyTorch
+
+
+def _cpp_or_skip():
+    from gsplatloc.render.cpp_backend import cpp_status
+
+    ok, why = cpp_status()
+    if not ok:
+        pytest.skip(why)
+
+
+@pytest.mark.parametrize("n_par", [6, 8])
+@pytest.mark.parametrize("ab", [(0.0, 0.0), (0.2, -0.1)], ids=["unit-gain", "gain-and-bias"])
+def test_compiled_level_terms_match_torch(n_par, ab):
+    """The compiled kernel's Huber sum, valid count and normal equations of one level
+    equal the PyTorch reference's: a textured random query with its gradients, points
+    inside, on and outside the image border and behind the camera, residuals on both
+    sides of the Huber threshold."""
+    _cpp_or_skip()
+    H, Wd = 48, 64
+    g = torch.Generator().manual_seed(4)
+    q = F.avg_pool2d(torch.rand(1, 3, H + 3, Wd + 3, generator=g, dtype=F64), 4, stride=1)  # [1,3,H,W]
+    X = _camera_points(500, K64, Wd, H, margin=-6.0, seed=5)  # some project outside
+    X[:7, 2] *= -1.0  # behind the camera
+    ref_colours = torch.rand(500, 3, generator=g, dtype=F64)
+    level = W._Level(K64, Wd, H, torch.cat([q, W._gradients(q)], 1), X, ref_colours)
+    pose = (*POSE, torch.tensor(ab, dtype=F64))
+    k = 0.1
+    for jac in (True, False):
+        ref = W._terms_torch(level, pose, k, n_par, jac)
+        got = W._terms_cpp(level, pose, k, n_par, jac)
+        assert 0 < got.n_ok == ref.n_ok < 493  # some points dropped
+        assert got.huber_sum == pytest.approx(ref.huber_sum, rel=1e-12)
+        if jac:
+            assert got.H.shape == (n_par, n_par)
+            torch.testing.assert_close(got.H, ref.H, rtol=1e-11, atol=1e-12)
+            torch.testing.assert_close(got.g, ref.g, rtol=1e-11, atol=1e-12)
+        else:
+            assert got.H is None and got.g is None
+    r = W._residuals(level, *pose, jacobian=False)[0]
+    assert bool((r.abs() > k).any()) and bool((r.abs() <= k).any())  # both Huber regimes exercised
+
+
+def test_compiled_warp_reaches_the_torch_warps_pose(exact_room):
+    """The whole Gauss-Newton warp with the compiled kernel takes the same steps as with
+    the PyTorch reference: same pose to float rounding, same iteration count."""
+    _cpp_or_skip()
+    from gsplatloc.synthetic import render_view
+
+    room, cam, R, t, q, _ = exact_room
+    R0 = rotation_from_axis_angle(np.radians([1.0, -0.6, 0.4])) @ R
+    t0 = -R0 @ (camera_center(R, t) + np.array([0.02, -0.015, 0.01]))
+    ref, depth = render_view(room, R0, t0, cam)
+    args = (T(q) / 255, T(ref) / 255, T(depth), torch.ones(240, 320), T(cam.K), T(R0), T(t0))
+    a = refine(*args, WarpConfig(backend="torch"))
+    b = refine(*args, WarpConfig(backend="cpp"))
+    assert a.iterations == b.iterations > 0
+    torch.testing.assert_close(b.R, a.R, rtol=0, atol=1e-6)
+    torch.testing.assert_close(b.t, a.t, rtol=0, atol=1e-6)
+    assert b.loss == pytest.approx(a.loss, rel=1e-9)
+    assert pose_errors(b.R, b.t, R, t)[0] < 1e-3
+
+
+def test_warp_backend_is_checked():
+    with pytest.raises(Exception, match="backend"):
+        WarpConfig(backend="numba")

@@ -1342,6 +1342,11 @@ std::vector<torch::Tensor> project_backward(
     double near_plane, double far_plane, double eps2d, const torch::Tensor& g_means2d,
     const torch::Tensor& g_conics, const torch::Tensor& g_depths, const torch::Tensor& g_rgb);
 
+// The photometric warp's per-level sums (gsplatloc/localize/csrc/warp_cpu.cpp).
+std::vector<torch::Tensor> warp_terms(const torch::Tensor& X, const torch::Tensor& ref, const torch::Tensor& query,
+                                      const torch::Tensor& K, const torch::Tensor& R, const torch::Tensor& t,
+                                      const torch::Tensor& ab, double huber, int64_t n_par, bool jacobian);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "composite forward (CPU)");
   m.def("backward", &backward, "composite backward (CPU)");
@@ -1349,5 +1354,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("depth_order", &depth_order, "active indices sorted by depth (stable)");
   m.def("project_forward", &project_forward, "projection and SH colour forward (CPU)");
   m.def("project_backward", &project_backward, "projection and SH colour backward (CPU)");
+  m.def("warp_terms", &warp_terms, "photometric warp: Huber sum and normal equations of one level (CPU)");
   m.def("num_threads", []() { return omp_get_max_threads(); });
 }
