@@ -799,6 +799,27 @@ inline void feature_dots(const S* f, const S* gt, int D, S out[SBP]) {
   for (int p = 0; p < SBP; ++p) out[p] = (part[0][p] + part[1][p]) + (part[2][p] + part[3][p]);
 }
 
+// float: feature_dots in native vectors, only for the vectors of lanes (VL pixels: two
+// rows of the 4x4 sub-block with AVX2) that the row reaches; the others are set to 0 (their
+// weight is 0, so the value is never used). Per lane the same sums in the same order.
+inline void feature_dots_f(const float* f, const float* gt, int D, uint32_t take, float out[SBP]) {
+  constexpr int K = 4;
+  constexpr uint32_t LANES = (uint32_t(1) << VL) - 1;
+  for (int k = 0; k < NV; ++k) {
+    const int o = k * VL;
+    if (!((take >> o) & LANES)) {
+      storeN(out + o, vfN{});
+      continue;
+    }
+    vfN part[K] = {};
+    int d = 0;
+    for (; d + K <= D; d += K)
+      for (int j = 0; j < K; ++j) part[j] += f[d + j] * loadN(gt + size_t(d + j) * SBP + o);
+    for (; d < D; ++d) part[0] += f[d] * loadN(gt + size_t(d) * SBP + o);
+    storeN(out + o, (part[0] + part[1]) + (part[2] + part[3]));
+  }
+}
+
 // float, D = 64: df += sum over the lanes of w[p] dL/dfeature(p), in registers, per
 // group of 4 lanes that the row reaches (lanes without a feature row read zeros).
 inline void feature_grads_f64(const LaneGrads<float>& lg, uint32_t take, const float* w,
@@ -861,7 +882,10 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
     const S* v = tl.base[l];
     S g[SBP];
     if (dense) {
-      feature_dots<S, DC>(tl.feat[l], lg.gt.data(), D, g);
+      if constexpr (std::is_same<S, float>::value)
+        feature_dots_f(tl.feat[l], lg.gt.data(), D, take, g);
+      else
+        feature_dots<S, DC>(tl.feat[l], lg.gt.data(), D, g);
     } else {  // few feature lanes (a feature subset): per contributing lane
       std::fill(g, g + SBP, S(0));
       const S* f = tl.feat[l];
