@@ -4,7 +4,8 @@
 Gaussian window, sigma 1.5, reflect padding, C1 = 0.01^2, C2 = 0.03^2, eps 1e-12) for
 images in [0, 1], to float rounding, but filters all five moments (x, y, x^2, y^2, xy)
 as one 15-channel image with one padding and two depthwise convolutions, instead of ten
-convolutions and ten paddings (kornia's path when gradients are recorded).
+convolutions and ten paddings (kornia's path when gradients are recorded); on CPU a
+compiled kernel computes the same (``csrc/ssim_cpu.cpp``, see :func:`ssim`).
 """
 from __future__ import annotations
 
@@ -41,15 +42,40 @@ def _blur(t: Tensor, k: Tensor) -> Tensor:
     return F.conv2d(t, k.view(1, 1, -1, 1).expand(m, 1, -1, 1), groups=m)
 
 
-def ssim(x: Tensor, y: Tensor, window: int = 11) -> Tensor:
+def ssim(x: Tensor, y: Tensor, window: int = 11, backend: str = "auto") -> Tensor:
     """Mean SSIM of two images x, y [H,W,C] (values in [0,1]); differentiable in both.
 
     The image must be larger than ``window // 2`` in both directions (reflect padding).
+    ``backend``: "torch" (:func:`_ssim_torch`, the reference), "cpp" (the compiled kernel
+    ``csrc/ssim_cpu.cpp``: CPU, x the only input with a gradient) or "auto" (cpp where it
+    applies and the compiled backend loads). The training step's SSIM at 640x360: ~55-85
+    ms forward+backward in PyTorch (depthwise convolutions), ~10 ms compiled (2 cores).
     """
     if x.shape != y.shape or x.dim() != 3:
         raise ValueError(f"ssim needs two [H,W,C] images of one shape, got {tuple(x.shape)}, {tuple(y.shape)}")
-    c = x.shape[2]
+    if min(x.shape[0], x.shape[1]) <= window // 2:
+        raise ValueError(f"ssim: the image ({x.shape[1]}x{x.shape[0]}) must be larger than window // 2 = "
+                         f"{window // 2}")
+    if backend not in ("auto", "torch", "cpp"):
+        raise ValueError(f"ssim backend {backend!r}: expected auto, torch or cpp")
     k = gaussian_window(window, 1.5, x.dtype, x.device)
+    if backend != "torch":
+        usable = (x.device.type == "cpu" and y.device.type == "cpu" and x.dtype == y.dtype
+                  and x.dtype in (torch.float32, torch.float64) and not (y.requires_grad and torch.is_grad_enabled()))
+        from ..render.cpp_backend import cpp_status, ssim_cpp
+
+        if backend == "cpp":
+            if not usable:
+                raise ValueError("ssim backend 'cpp' needs float CPU images of one dtype and no gradient for y")
+            return ssim_cpp(x, y, k)
+        if usable and cpp_status()[0]:
+            return ssim_cpp(x, y, k)
+    return _ssim_torch(x, y, k)
+
+
+def _ssim_torch(x: Tensor, y: Tensor, k: Tensor) -> Tensor:
+    """The PyTorch SSIM (window k [K]): the five moments blurred as one image."""
+    c = x.shape[2]
     a, b = x.permute(2, 0, 1)[None], y.permute(2, 0, 1)[None]
     mu1, mu2, e11, e22, e12 = _blur(torch.cat([a, b, a * a, b * b, a * b], 1), k).split(c, 1)
     mu11, mu22, mu12 = mu1 * mu1, mu2 * mu2, mu1 * mu2

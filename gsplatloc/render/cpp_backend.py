@@ -13,7 +13,9 @@ Two compiled passes, each forward and backward behind one
   ``csrc/rasterize_cpu.cpp``; OpenMP over 16x16 tiles).
 
 The same extension carries the photometric warp's per-level sums (:func:`warp_terms`,
-``gsplatloc/localize/csrc/warp_cpu.cpp``), used by :mod:`gsplatloc.localize.warp`.
+``gsplatloc/localize/csrc/warp_cpu.cpp``), used by :mod:`gsplatloc.localize.warp`, and
+the training loss's SSIM (:func:`ssim_cpp`, ``gsplatloc/mapping/csrc/ssim_cpu.cpp``), used
+by :func:`gsplatloc.mapping.losses.ssim`.
 
 Same semantics as the torch backend (:mod:`.projection`, :mod:`.sh`, :mod:`.composite`,
 :mod:`.tiles`): the outputs agree to float rounding (radii and visibility exactly, but
@@ -49,13 +51,15 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 __all__ = ["CACHE_ENV", "FUSED_PROJECTION", "cpp_status", "composite_cpp", "load_extension",
-           "project_cpp", "warp_terms"]
+           "project_cpp", "ssim_cpp", "warp_terms"]
 
 #: environment variable: cache root (default ~/.cache/gsplatloc)
 CACHE_ENV = "GSPLATLOC_CACHE_DIR"
-#: the extension's sources, relative to the package folder: the renderer's two passes and
-#: the photometric warp's per-level sums (:func:`warp_terms`)
-_SOURCES = ("render/csrc/rasterize_cpu.cpp", "render/csrc/project_cpu.cpp", "localize/csrc/warp_cpu.cpp")
+#: the extension's sources, relative to the package folder: the renderer's two passes, the
+#: photometric warp's per-level sums (:func:`warp_terms`) and the training loss's SSIM
+#: (:func:`ssim_cpp`)
+_SOURCES = ("render/csrc/rasterize_cpu.cpp", "render/csrc/project_cpu.cpp", "localize/csrc/warp_cpu.cpp",
+            "mapping/csrc/ssim_cpu.cpp")
 _CFLAGS = ("-O3", "-march=native", "-fopenmp")
 if platform.machine().lower() in ("x86_64", "amd64"):
     # the compositing loops run over 16 float lanes (one 4x4 pixel block): one AVX-512
@@ -343,3 +347,24 @@ def warp_terms(X: Tensor, ref: Tensor, query: Tensor, K: Tensor, R: Tensor, t: T
     ab [2]; H and g are zeros without ``jacobian``."""
     H, g, stats = _ext().warp_terms(X, ref, query, K, R, t, ab, float(huber), int(n_par), bool(jacobian))
     return H, g, float(stats[0]), int(stats[1])
+
+
+class _SsimCpp(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, y, window):
+        value, blurred = _ext().ssim_forward(x, y, window)
+        ctx.save_for_backward(x, y, window, blurred)
+        return value
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        x, y, window, blurred = ctx.saved_tensors
+        return _ext().ssim_backward(x, y, window, blurred, float(grad)), None, None
+
+
+def ssim_cpp(x: Tensor, y: Tensor, window: Tensor) -> Tensor:
+    """Mean SSIM of two images x, y [H,W,C] (CPU, float32 or float64, one dtype) with the
+    1-D Gaussian ``window`` [K] (odd K), compiled (see ``gsplatloc.mapping.losses``, whose
+    PyTorch path is the reference); differentiable in x only (y is the target)."""
+    return _SsimCpp.apply(x.contiguous(), y.detach().contiguous(), window.to(x.dtype).contiguous())

@@ -48,3 +48,60 @@ def test_gaussian_window_is_kornias():
 def test_ssim_rejects_mismatched_shapes():
     with pytest.raises(ValueError, match="one shape"):
         ssim(torch.zeros(16, 16, 3), torch.zeros(16, 17, 3))
+
+
+def _cpp_or_skip():
+    from gsplatloc.render.cpp_backend import cpp_status
+
+    ok, why = cpp_status()
+    if not ok:
+        pytest.skip(why)
+
+
+@pytest.mark.parametrize("shape", [(6, 7, 3), (24, 31, 3), (64, 48, 3), (17, 40, 1), (33, 12, 4)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_ssim_matches_kornia_value_and_gradient(shape, dtype):
+    """The compiled SSIM (the training loss on CPU: y the target, no gradient) against
+    kornia: value and d/dx, down to images just larger than the window's radius (every
+    pixel then within the reflected border)."""
+    _cpp_or_skip()
+    g = torch.Generator().manual_seed(7 + sum(shape))
+    y = torch.rand(shape, generator=g, dtype=dtype)
+    x0 = (y + 0.2 * torch.randn(shape, generator=g, dtype=dtype)).clamp(0, 1)
+    out = {}
+    for name, fn in (("cpp", lambda a, b: ssim(a, b, backend="cpp")), ("kornia", _kornia_ssim)):
+        x = x0.clone().requires_grad_(True)
+        v = fn(x, y)
+        v.backward()
+        out[name] = (v.detach(), x.grad)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    assert torch.allclose(out["cpp"][0], out["kornia"][0], atol=tol, rtol=0)
+    scale = float(out["kornia"][1].abs().max())
+    assert scale > 0
+    assert torch.allclose(out["cpp"][1], out["kornia"][1], atol=tol * scale * 10, rtol=0)
+
+
+def test_compiled_ssim_gradcheck():
+    _cpp_or_skip()
+    g = torch.Generator().manual_seed(3)
+    y = torch.rand(9, 13, 2, generator=g, dtype=torch.float64)
+    x = torch.rand(9, 13, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a: ssim(a, y, backend="cpp"), (x,))
+
+
+def test_ssim_backends_auto_and_checks():
+    """auto: the compiled kernel for a CPU target without gradient (same value, bit for
+    bit), PyTorch when the target needs a gradient; cpp refuses that case; images not
+    larger than the window's radius are refused with a clear error."""
+    _cpp_or_skip()
+    g = torch.Generator().manual_seed(5)
+    x, y = torch.rand(20, 30, 3, generator=g), torch.rand(20, 30, 3, generator=g)
+    assert torch.equal(ssim(x, y), ssim(x, y, backend="cpp"))
+    yy = y.clone().requires_grad_(True)
+    assert torch.equal(ssim(x, yy), ssim(x, y, backend="torch"))
+    with pytest.raises(ValueError, match="no gradient for y"):
+        ssim(x, yy, backend="cpp")
+    with pytest.raises(ValueError, match="larger than window"):
+        ssim(torch.zeros(5, 30, 3), torch.zeros(5, 30, 3))
+    with pytest.raises(ValueError, match="backend"):
+        ssim(x, y, backend="numba")
