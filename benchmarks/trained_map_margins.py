@@ -7,7 +7,8 @@ of poses localized on a map that one float-rounding change moves by more than so
 their margins. Their limits are taken from several builds: for each seed (default 0-5)
 this builds the session map with ``TrainConfig(seed=SEED)`` and prints one JSON line with
 what these tests measure: the Coarse / Base / Fine report (tests/localize/test_localize.py),
-Fine from the truth moved 5 cm / 1 deg (test_guided.py), Coarse against landmarks vs
+Fine from the truth moved 5 cm / 1 deg (test_guided.py), Base from a prior 8 cm / 2.5 deg
+off (test_localize.py), Coarse against landmarks vs
 Gaussians (tests/mapping/test_landmarks.py) and the session walk over real loopback HTTP
 (tests/serve/test_serve_sessions.py). Maps are kept under ``--work`` and reused.
 """
@@ -57,6 +58,18 @@ def fine_from_perturbed(gm, loc, scene) -> dict:
              for f, p in zip(scene.queries, priors)]
         out[name] = {"m": _median(e, 0), "deg": _median(e, 1), "per_query_m": [round(x[0], 4) for x in e]}
     return out
+
+
+def prior(loc, scene) -> dict:
+    """Base from a prior 8 cm / 2.5 deg off (tests/localize/test_localize.py)."""
+    from test_localize import prior_refinements
+
+    e = [e1 for _, e1 in prior_refinements(loc, scene)]
+    ok = [x for x in e if x is not None]
+    return {"per_query_cm": [None if x is None else round(100 * x[0], 3) for x in e],
+            "per_query_deg": [None if x is None else round(x[1], 4) for x in e],
+            "median_cm": round(100 * _median(ok, 0), 3) if ok else None,
+            "median_deg": round(_median(ok, 1), 4) if ok else None}
 
 
 def coarse_landmarks(gm, scene) -> dict:
@@ -134,6 +147,7 @@ def main() -> None:
         loc = Localizer(gm, device="cpu")
         line = {"seed": seed, "report": report(loc, scene), "fine_from_perturbed": fine_from_perturbed(gm, loc, scene),
                 "coarse": coarse_landmarks(gm, scene), "session_walk": session_walk(loc, scene),
+                "prior": prior(loc, scene),
                 "time_s": round(time.perf_counter() - t0, 1)}
         print(json.dumps(line), flush=True)
 

@@ -100,11 +100,13 @@ def test_fine_against_landmarks_refines_a_perturbed_pose(room_map, room_scene):
             assert r.diagnostics["fine_warp_kept"] == (r.diagnostics["warp_psnr"] >= 30.0)
     # measured (5 cm / 1 deg start, median over the 6 queries) over six builds of this map
     # (benchmarks/trained_map_margins.py, seeds 0-5): auto 0.47-1.43 cm / 0.083-0.289 deg,
-    # features 0.64-1.06 cm / 0.107-0.193 deg. With Fine's earlier radii (12, 6, 4) px,
-    # smaller than the start's ~20 px error, auto ended 2.9 and 3.2 cm off on two of five
+    # features 0.64-1.06 cm / 0.107-0.193 deg; with the compiled SSIM (another rounding in
+    # training) auto 0.65-2.27 / 0.092-0.427, features 0.66-1.28 / 0.135-0.217. With Fine's
+    # earlier radii (12, 6, 4) px, smaller than the start's ~20 px error, auto ended 2.9
+    # and 3.2 cm off on two of five
     for name, e in errs.items():
         t, rot = np.median([x[0] for x in e]), np.median([x[1] for x in e])
-        assert t < 0.025 and rot < 0.4, (name, t, rot)
+        assert t < 0.03 and rot < 0.55, (name, t, rot)
 
 
 def test_fine_without_landmarks_matches_rendered_features(room_map):

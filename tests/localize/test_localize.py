@@ -38,8 +38,8 @@ def test_coarse_recovers_known_poses(room_report):
 def test_base_and_fine_refine_coarse(room_report):
     v = room_report["variants"]
     c, b, f = (v[k]["median_translation_cm"] for k in ("coarse", "base", "fine"))
-    # (at most 0.37 over seeds 0-5 below; on seed 6, whose Coarse is unusually good,
-    # 2.52 cm, Base / Coarse is 0.52)
+    # (at most 0.37-0.38 over seeds 0-5 below, both releases; on seed 6 of the previous
+    # release, whose Coarse was unusually good, 2.52 cm, Base / Coarse 0.52)
     assert b < 0.7 * c, (c, b)
     assert f < 0.7 * c, (c, f)
     assert v["base"]["median_rotation_deg"] < v["coarse"]["median_rotation_deg"]
@@ -47,8 +47,10 @@ def test_base_and_fine_refine_coarse(room_report):
     # centimetres / degrees on a 256x192 image of a 5 m room. Over six builds of the map
     # (benchmarks/trained_map_margins.py, training seeds 0-5; vectorised row sums in the
     # compiled backward, Fine's radii (24, 12, 4)): Base 0.49-2.19 cm / 0.109-0.492 deg,
-    # Fine 0.51-1.55 / 0.083-0.289, Base / Coarse at most 0.37, Fine / Coarse 0.26
-    assert b < 3.0 and f < 2.5, (b, f)
+    # Fine 0.51-1.55 / 0.083-0.289, Base / Coarse at most 0.37, Fine / Coarse 0.26; with
+    # the compiled SSIM (another float rounding in training): Base 0.67-1.44 / 0.090-0.315,
+    # Fine 0.65-2.46 / 0.098-0.352, Base / Coarse 0.37, Fine / Coarse 0.38
+    assert b < 3.0 and f < 3.0, (b, f)
     assert v["base"]["median_rotation_deg"] < 0.6 and v["fine"]["median_rotation_deg"] < 0.45
     # 2 cm / 2 deg recall: 4-6 of 6 on most builds, 3 of 6 on the worst of eight builds that
     # differed only in float rounding (compiled vs torch projection, 1 or 2 threads, seeds
@@ -84,23 +86,34 @@ def test_blank_query_is_not_localized(room_localizer, room_scene):
     assert not res.localized and "keypoints" in res.reason
 
 
-def test_prior_is_refined_back_to_the_truth(room_localizer, room_scene):
-    """8 cm / 2.5 deg off -> measured 0.36 / 0.018, 2.75 / 0.48, 0.61 / 0.10 (cm / deg; on the
-    other map 0.44 / 0.078, 2.21 / 0.37, 1.10 / 0.17): medians 0.61 / 0.10 and 1.10 / 0.17."""
+def prior_refinements(localizer, scene, n: int = 3) -> list:
+    """Base from a prior 8 cm / 2.5 deg off the truth (random directions, seed 1) for the
+    first n queries: [(start error, result)] with errors (m, deg) or None if not localized
+    (also benchmarks/trained_map_margins.py)."""
     rng = np.random.default_rng(1)
-    errors = []
-    for f in room_scene.queries[:3]:
+    out = []
+    for f in scene.queries[:n]:
         axis = rng.normal(size=3)
         dR = rotation_from_axis_angle(axis / np.linalg.norm(axis) * np.radians(2.5))
         R0 = dR @ f.R
         d = rng.normal(size=3)
         C0 = f.center + d / np.linalg.norm(d) * 0.08
         prior = (R0, -R0 @ C0)
-        e0 = pose_errors(*prior, f.R, f.t)
-        res = room_localizer.localize(f.load_image(), f.camera.K, variant="base", prior=prior)
-        assert res.localized
-        e1 = pose_errors(res.R, res.t, f.R, f.t)
-        assert e1[0] < 0.4 * e0[0] and e1[1] < 0.4 * e0[1], (e0, e1)  # 8 cm / 2.5 deg -> < 3.2 cm / 1 deg
+        res = localizer.localize(f.load_image(), f.camera.K, variant="base", prior=prior)
+        out.append((pose_errors(*prior, f.R, f.t), pose_errors(res.R, res.t, f.R, f.t) if res.localized else None))
+    return out
+
+
+def test_prior_is_refined_back_to_the_truth(room_localizer, room_scene):
+    """8 cm / 2.5 deg off. Over six builds of the test map (seeds 0-5, compiled SSIM;
+    benchmarks/trained_map_margins.py "prior"): per query 0.25-3.44 cm / 0.057-0.66 deg,
+    medians 0.55-1.22 cm / 0.081-0.285 deg (the limit of 0.4x the start, 3.2 cm, was set on
+    one build, 2.75 cm; seed 0 now ends one query at 3.44). Each query must end well inside
+    its start (< 0.5x: 4 cm / 1.25 deg), the median near the truth."""
+    errors = []
+    for e0, e1 in prior_refinements(room_localizer, room_scene):
+        assert e1 is not None
+        assert e1[0] < 0.5 * e0[0] and e1[1] < 0.5 * e0[1], (e0, e1)
         errors.append(e1)
     med = np.median(np.array(errors), axis=0)
     assert med[0] < 0.025 and med[1] < 0.4, errors

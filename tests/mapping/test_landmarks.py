@@ -103,11 +103,13 @@ def test_coarse_with_landmarks_recovers_the_poses(room_map, room_scene, landmark
     tg = np.median([e[0] for e in eg])
     # measured over six builds of this short map (benchmarks/trained_map_margins.py, seeds
     # 0-5): landmarks 4.2-7.4 cm / 0.74-1.46 deg, Gaussians 5.5-8.8 cm, landmarks /
-    # Gaussians 0.49-1.18. On this map the two are close (one seed's landmarks 6.5 vs 5.5
-    # cm; their gain is on the real scenes, README), so this checks that the landmarks
-    # localize at the Gaussians' level, not that they beat them here.
-    assert tl < 0.10 and rl < 2.0, (tl, rl)
-    assert tl < 1.4 * tg, (tl, tg)
+    # Gaussians 0.49-1.18; with the compiled SSIM (another float rounding in training)
+    # landmarks 3.8-9.0 cm / 0.55-1.92 deg, Gaussians 5.9-9.7 cm, ratio 0.39-1.53. On this
+    # map the two are close and each seed draws its own (their gain is on the real scenes,
+    # README), so this checks that the landmarks localize at the Gaussians' level, not that
+    # they beat them here.
+    assert tl < 0.12 and rl < 2.5, (tl, rl)
+    assert tl < 1.8 * tg, (tl, tg)
 
 
 def test_maps_without_landmarks_use_the_gaussians(room_map):
