@@ -2,8 +2,8 @@
 
     .venv/bin/python benchmarks/localize_ablation.py SCENE MAP [CONFIG_JSON ...]
 
-Each CONFIG_JSON is a dict of LocalizerConfig fields (``warp`` as a dict of WarpConfig
-fields), plus an optional ``"variants"`` list (default coarse, base, fine), e.g.
+Each CONFIG_JSON is a dict of LocalizerConfig fields (``warp`` and ``pnp`` as dicts of
+WarpConfig / PnPConfig fields), plus an optional ``"variants"`` list (default coarse, base, fine), e.g.
 ``'{"fine_warp": "off"}' '{"fine_landmark_reproj_error": 3.0, "fine_landmark_ratio": 0.95}'``;
 none = the defaults. Prints one JSON line per config: per variant the median translation
 (cm = scene units x 100), median rotation (deg), localized count and median seconds per
@@ -21,6 +21,7 @@ import numpy as np
 from gsplatloc.data import load_scene
 from gsplatloc.evaluation.metrics import pose_error
 from gsplatloc.localize import Localizer, LocalizerConfig
+from gsplatloc.localize.pnp import PnPConfig
 from gsplatloc.localize.warp import WarpConfig
 from gsplatloc.mapping import GaussianMap
 
@@ -30,6 +31,8 @@ def run_config(gm: GaussianMap, scene, images: list, cfg: dict) -> dict:
     variants = tuple(cfg.pop("variants", ("coarse", "base", "fine")))
     if "warp" in cfg:
         cfg["warp"] = WarpConfig(**cfg["warp"])
+    if "pnp" in cfg:
+        cfg["pnp"] = PnPConfig(**cfg["pnp"])
     loc = Localizer(gm, config=LocalizerConfig(**cfg))
     errs = {v: [] for v in variants}
     times = {v: [] for v in variants}
