@@ -57,7 +57,7 @@ class WarpConfig:
     # (gsplatloc/localize/csrc/warp_cpu.cpp; float64 CPU tensors), "torch" = the PyTorch
     # reference (_terms_torch), "auto" = cpp on CPU where the compiled backend loads.
     # Same sums to float rounding; the kernel skips the per-pixel residual and Jacobian
-    # tensors: the warp of a 640 px query 0.75 -> 0.1 s (ngp_fox, 2 cores)
+    # tensors: the warp of a 640 px query 0.67-0.77 -> 0.19-0.27 s (ngp_fox, 2 AVX2 cores)
     backend: Literal["auto", "torch", "cpp"] = "auto"
     adam_iterations: int = 250
     adam_lr: float = 1e-3

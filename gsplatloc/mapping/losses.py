@@ -49,7 +49,7 @@ def ssim(x: Tensor, y: Tensor, window: int = 11, backend: str = "auto") -> Tenso
     ``backend``: "torch" (:func:`_ssim_torch`, the reference), "cpp" (the compiled kernel
     ``csrc/ssim_cpu.cpp``: CPU, x the only input with a gradient) or "auto" (cpp where it
     applies and the compiled backend loads). The training step's SSIM at 640x360: ~55-85
-    ms forward+backward in PyTorch (depthwise convolutions), ~10 ms compiled (2 cores).
+    ms forward+backward in PyTorch (depthwise convolutions), 19-20 ms compiled (2 AVX2 cores).
     """
     if x.shape != y.shape or x.dim() != 3:
         raise ValueError(f"ssim needs two [H,W,C] images of one shape, got {tuple(x.shape)}, {tuple(y.shape)}")
