@@ -22,7 +22,7 @@ Same semantics as the torch backend (:mod:`.projection`, :mod:`.sh`, :mod:`.comp
 for a 3-sigma radius within rounding of an integer).
 
 The extension is compiled on first use with ``torch.utils.cpp_extension.load`` (ninja,
-a C++ compiler with OpenMP; ~30-60 s, once per machine) into
+a C++ compiler with OpenMP; ~0.5-2 minutes, once per machine) into
 ``~/.cache/gsplatloc/torch_extensions/`` (``GSPLATLOC_CACHE_DIR`` overrides the
 ``~/.cache/gsplatloc`` part), in a directory keyed by the sources, the flags, the
 torch version and the CPU (the code is built with ``-march=native``), so that a home
