@@ -245,12 +245,10 @@ def _residuals(level: _Level, Rrel: torch.Tensor, trel: torch.Tensor, ab: torch.
     return r, torch.cat([J, Jab], -1), ok
 
 
-def _robust(r: torch.Tensor, k: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Huber weights [M,C] and robust mean loss."""
+def _huber_weights(r: torch.Tensor, k: float) -> torch.Tensor:
+    """IRLS weights of the Huber loss for residuals r (any shape): 1 inside k, k / |r| out."""
     a = r.abs()
-    w = torch.where(a <= k, torch.ones_like(a), k / a.clamp_min(1e-12))
-    loss = torch.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))
-    return w, loss.mean()
+    return torch.where(a <= k, torch.ones_like(a), k / a.clamp_min(1e-12))
 
 
 def _huber(a: torch.Tensor, k: float) -> torch.Tensor:
@@ -276,7 +274,7 @@ def _terms_torch(level: _Level, pose, k: float, n_par: int, jacobian: bool) -> _
     r, J, ok = _residuals(level, *pose, jacobian=jacobian)
     terms = _Terms(float(_huber(r.abs(), k).sum()), int(ok.sum()))
     if jacobian:
-        w = _robust(r, k)[0]
+        w = _huber_weights(r, k)
         Jm = J[..., :n_par].reshape(-1, n_par)
         JtW = (Jm * w.reshape(-1)[:, None]).T
         terms.H, terms.g = JtW @ Jm, JtW @ r.reshape(-1)
@@ -341,8 +339,7 @@ def _geo_residuals(geo: _Geo, K: torch.Tensor, Rrel: torch.Tensor, trel: torch.T
 
 
 def _geo_loss(r: torch.Tensor, k: float) -> float:
-    a = r.abs()
-    return float(torch.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k)).mean())
+    return float(_huber(r.abs(), k).mean())
 
 
 class _GNProblem:
@@ -402,8 +399,7 @@ class _GNProblem:
         g = terms.g / npix
         if self.geos[li] is not None:
             rg, Jg = _geo_residuals(self.geos[li], self.levels[li].K, Rc, tc)
-            ag = rg.abs()
-            wg = torch.where(ag <= cfg.geo_huber, torch.ones_like(ag), cfg.geo_huber / ag.clamp_min(1e-12))
+            wg = _huber_weights(rg, cfg.geo_huber)
             Jg = Jg.reshape(-1, 6)
             JgW = (Jg * wg.reshape(-1)[:, None]).T * (self.lam_g / max(rg.numel(), 1))
             H[:6, :6] += JgW @ Jg

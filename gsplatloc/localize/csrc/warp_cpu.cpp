@@ -3,7 +3,7 @@
 // Levenberg-Marquardt step needs, the Huber sum of the colour residuals and the sums of
 // the normal equations, instead of the per-pixel residual and Jacobian tensors.
 //
-// Semantics are those of warp._residuals / _robust / _penalized (the PyTorch reference):
+// Semantics are those of warp._residuals / _huber_weights / _penalized (the PyTorch reference):
 //   Xq = R X + t; (u, v) = K-projection; valid iff z > 1e-6 and 1 <= u <= W-1, 1 <= v <= H-1;
 //   the query's colours and central-difference gradients sampled bilinearly at (u, v)
 //   (grid_sample, align_corners=False: pixel centres at +0.5);
