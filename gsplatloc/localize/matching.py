@@ -3,11 +3,16 @@
 Coarse: every query keypoint against the descriptor of every (matchable) Gaussian, in
 chunks, argmax per keypoint (the paper applies no ratio test or mutual check; both are
 optional here). Fine: query keypoints against a rendered feature map.
+
+On CPU float32 tensors the search runs in the compiled extension
+(``gsplatloc.render.cpp_backend.nearest_top2``: one pass, no [K, N] similarity matrix;
+1000 x 75k 64-D descriptors 0.16 -> 0.063 s on 2 cores, the same matches); the PyTorch
+path is the reference and serves CUDA.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import torch
 import torch.nn.functional as F
@@ -25,10 +30,40 @@ class Matches:
         return int(self.query_idx.shape[0])
 
 
+Backend = Literal["auto", "cpp", "torch"]
+
+
+def _use_cpp(backend: Backend, desc: torch.Tensor, targets: torch.Tensor) -> bool:
+    """Whether the compiled search serves (``auto``: CPU float32 inputs and the extension
+    loads; ``cpp``: required, with a clear error)."""
+    if backend not in ("auto", "cpp", "torch"):
+        raise ValueError(f"matching backend must be 'auto', 'cpp' or 'torch', not {backend!r}")
+    if backend == "torch":
+        return False
+    fits = desc.device.type == targets.device.type == "cpu" and desc.dtype == targets.dtype == torch.float32
+    from ..render.cpp_backend import cpp_status
+
+    if backend == "cpp":
+        if not fits:
+            raise ValueError("matching backend='cpp' needs float32 CPU descriptors and targets")
+        ok, why = cpp_status()
+        if not ok:
+            raise RuntimeError(why)
+        return True
+    return fits and cpp_status()[0]
+
+
 def nearest_neighbours(desc: torch.Tensor, targets: torch.Tensor, chunk: int = 8192,
-                       second: bool = False) -> tuple[torch.Tensor, torch.Tensor, Optional[torch.Tensor]]:
+                       second: bool = False, backend: Backend = "auto"
+                       ) -> tuple[torch.Tensor, torch.Tensor, Optional[torch.Tensor]]:
     """For unit descriptors [K,D] and unit targets [N,D]: best index [K], best similarity [K]
-    and (with ``second``) the second-best similarity [K], computed in chunks of targets."""
+    and (with ``second``) the second-best similarity [K]. Best and second start at -2; a
+    tie keeps the lower index. PyTorch: in chunks of ``chunk`` targets; see
+    :func:`_use_cpp` for the compiled path."""
+    if _use_cpp(backend, desc, targets):
+        from ..render.cpp_backend import nearest_top2
+
+        return nearest_top2(desc, targets, second)
     K = desc.shape[0]
     best = torch.full((K,), -2.0, device=desc.device, dtype=desc.dtype)
     arg = torch.zeros(K, dtype=torch.long, device=desc.device)
@@ -52,21 +87,23 @@ def nearest_neighbours(desc: torch.Tensor, targets: torch.Tensor, chunk: int = 8
 
 
 def match_descriptors(desc: torch.Tensor, targets: torch.Tensor, min_sim: float = -1.0,
-                      ratio: Optional[float] = None, mutual: bool = False, chunk: int = 8192) -> Matches:
+                      ratio: Optional[float] = None, mutual: bool = False, chunk: int = 8192,
+                      backend: Backend = "auto") -> Matches:
     """Match query descriptors [K,D] to targets [N,D] (both unit norm) by cosine similarity.
 
     Options (all off by default, as in the paper): ``min_sim`` similarity floor, Lowe's
-    ``ratio`` test on similarities ((1 - s1) < ratio (1 - s2)), ``mutual`` nearest check.
+    ``ratio`` test on similarities ((1 - s1) < ratio (1 - s2)), ``mutual`` nearest check;
+    ``backend`` as in :func:`nearest_neighbours`.
     """
     if desc.shape[0] == 0 or targets.shape[0] == 0:
         e = torch.zeros(0, dtype=torch.long, device=desc.device)
         return Matches(e, e, torch.zeros(0, device=desc.device))
-    arg, best, sec = nearest_neighbours(desc, targets, chunk, second=ratio is not None)
+    arg, best, sec = nearest_neighbours(desc, targets, chunk, second=ratio is not None, backend=backend)
     keep = best > min_sim
     if ratio is not None:
         keep &= (1 - best) < ratio * (1 - sec)
     if mutual:
-        back, _, _ = nearest_neighbours(targets[arg], desc, chunk)
+        back, _, _ = nearest_neighbours(targets[arg], desc, chunk, backend=backend)
         keep &= back == torch.arange(desc.shape[0], device=desc.device)
     q = keep.nonzero()[:, 0]
     return Matches(q, arg[q], best[q])

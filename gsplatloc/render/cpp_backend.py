@@ -45,21 +45,22 @@ import sys
 import threading
 import warnings
 from pathlib import Path
+from typing import Optional
 
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 __all__ = ["CACHE_ENV", "FUSED_PROJECTION", "cpp_status", "composite_cpp", "load_extension",
-           "project_cpp", "ssim_cpp", "warp_terms"]
+           "nearest_top2", "project_cpp", "ssim_cpp", "warp_terms"]
 
 #: environment variable: cache root (default ~/.cache/gsplatloc)
 CACHE_ENV = "GSPLATLOC_CACHE_DIR"
 #: the extension's sources, relative to the package folder: the renderer's two passes, the
-#: photometric warp's per-level sums (:func:`warp_terms`) and the training loss's SSIM
-#: (:func:`ssim_cpp`)
+#: photometric warp's per-level sums (:func:`warp_terms`), Coarse's descriptor matching
+#: (:func:`nearest_top2`) and the training loss's SSIM (:func:`ssim_cpp`)
 _SOURCES = ("render/csrc/rasterize_cpu.cpp", "render/csrc/project_cpu.cpp", "localize/csrc/warp_cpu.cpp",
-            "mapping/csrc/ssim_cpu.cpp")
+            "localize/csrc/match_cpu.cpp", "mapping/csrc/ssim_cpu.cpp")
 _CFLAGS = ("-O3", "-march=native", "-fopenmp")
 if platform.machine().lower() in ("x86_64", "amd64"):
     # the compositing loops run over 16 float lanes (one 4x4 pixel block): one AVX-512
@@ -347,6 +348,16 @@ def warp_terms(X: Tensor, ref: Tensor, query: Tensor, K: Tensor, R: Tensor, t: T
     ab [2]; H and g are zeros without ``jacobian``."""
     H, g, stats = _ext().warp_terms(X, ref, query, K, R, t, ab, float(huber), int(n_par), bool(jacobian))
     return H, g, float(stats[0]), int(stats[1])
+
+
+def nearest_top2(desc: Tensor, targets: Tensor, second: bool) -> tuple[Tensor, Tensor, Optional[Tensor]]:
+    """For descriptors [K,D] and targets [N,D] (float32 CPU): the most similar target [K]
+    (int64), its dot product [K] and, with ``second``, the second largest dot product [K]
+    (-2 with one target), compiled, without the [K,N] matrix (see
+    ``gsplatloc.localize.matching.nearest_neighbours``, whose PyTorch path is the
+    reference)."""
+    arg, best, sec = _ext().nearest_top2(desc, targets, bool(second))
+    return arg, best, sec if second else None
 
 
 class _SsimCpp(torch.autograd.Function):

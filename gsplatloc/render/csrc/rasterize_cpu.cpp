@@ -1371,6 +1371,9 @@ std::vector<torch::Tensor> warp_terms(const torch::Tensor& X, const torch::Tenso
                                       const torch::Tensor& K, const torch::Tensor& R, const torch::Tensor& t,
                                       const torch::Tensor& ab, double huber, int64_t n_par, bool jacobian);
 
+// Coarse's descriptor matching (gsplatloc/localize/csrc/match_cpu.cpp).
+std::vector<torch::Tensor> nearest_top2(const torch::Tensor& desc, const torch::Tensor& targets, bool second);
+
 // The training loss's SSIM (gsplatloc/mapping/csrc/ssim_cpu.cpp).
 std::vector<torch::Tensor> ssim_forward(const torch::Tensor& x, const torch::Tensor& y, const torch::Tensor& win);
 torch::Tensor ssim_backward(const torch::Tensor& x, const torch::Tensor& y, const torch::Tensor& win,
@@ -1384,6 +1387,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("project_forward", &project_forward, "projection and SH colour forward (CPU)");
   m.def("project_backward", &project_backward, "projection and SH colour backward (CPU)");
   m.def("warp_terms", &warp_terms, "photometric warp: Huber sum and normal equations of one level (CPU)");
+  m.def("nearest_top2", &nearest_top2, "best target, best and second similarity per query descriptor (CPU)");
   m.def("ssim_forward", &ssim_forward, "mean SSIM of two [H,W,C] images and the blurred moments (CPU)");
   m.def("ssim_backward", &ssim_backward, "d mean SSIM / d x (CPU)");
   m.def("num_threads", []() { return omp_get_max_threads(); });
