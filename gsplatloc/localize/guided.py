@@ -45,7 +45,7 @@ def project_points(xyz: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray,
 
 def guided_matches(kp_uv: np.ndarray, kp_desc: torch.Tensor, pt_uv: np.ndarray, pt_desc: torch.Tensor,
                    radius: float, max_candidates: int = 16, min_similarity: float = 0.5,
-                   ratio: Optional[float] = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   ratio: Optional[float] = None, backend: str = "auto") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Match keypoints (pixels [K,2], unit descriptors [K,D]) to projected points (pixels
     [M,2], unit descriptors [M,D]) lying within ``radius`` px (at most ``max_candidates``
     nearest per keypoint).
@@ -55,12 +55,25 @@ def guided_matches(kp_uv: np.ndarray, kp_desc: torch.Tensor, pt_uv: np.ndarray, 
     the second most similar candidate ((1 - s1) < ratio (1 - s2)); a point claimed by
     several keypoints keeps only the most similar one (one-to-one). Returns keypoint
     indices [Q], point indices [Q] and similarities [Q].
-    """
-    from scipy.spatial import cKDTree
 
+    ``backend``: "python" (a cKDTree query and batched dots, the reference), "cpp" (the
+    compiled extension: a grid of the points, one pass per keypoint; 4096 keypoints x 45k
+    points 50-65 -> ~5 ms) or "auto" (cpp for float32 CPU descriptors where it loads).
+    """
     empty = np.zeros(0, np.int64)
     if len(kp_uv) == 0 or len(pt_uv) == 0:
         return empty, empty, np.zeros(0)
+    if _use_cpp(backend, kp_desc, pt_desc):
+        from ..render.cpp_backend import guided_best
+
+        j1, s1, s2 = guided_best(kp_uv, kp_desc, pt_uv, pt_desc, radius, max_candidates)
+        keep = (j1 >= 0) & (s1 >= min_similarity)
+        if ratio is not None:
+            keep &= (s2 <= -2.0) | ((1.0 - s1) < ratio * (1.0 - s2))
+        q = np.nonzero(keep)[0]
+        return _one_to_one(q, j1[q], s1[q])
+    from scipy.spatial import cKDTree
+
     k = int(min(max_candidates, len(pt_uv)))
     dist, nn = cKDTree(pt_uv).query(kp_uv, k=k, distance_upper_bound=radius)
     dist, nn = dist.reshape(len(kp_uv), k), nn.reshape(len(kp_uv), k)
@@ -78,8 +91,19 @@ def guided_matches(kp_uv: np.ndarray, kp_desc: torch.Tensor, pt_uv: np.ndarray, 
         s2 = sim[rows, order[:, 1]]
         keep &= (s2 <= -2.0) | ((1.0 - s1) < ratio * (1.0 - s2))
     q = np.nonzero(keep)[0]
-    j, s = j1[q], s1[q]
-    # one-to-one: the most similar keypoint keeps a point claimed several times
+    return _one_to_one(q, j1[q], s1[q])
+
+
+def _use_cpp(backend: str, kp_desc: torch.Tensor, pt_desc: torch.Tensor) -> bool:
+    from ..render.cpp_backend import use_compiled
+
+    fits = kp_desc.device.type == pt_desc.device.type == "cpu" and kp_desc.dtype == pt_desc.dtype == torch.float32
+    return use_compiled(backend, fits, "guided matching backend='cpp' needs float32 CPU descriptors", "python")
+
+
+def _one_to_one(q: np.ndarray, j: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keypoints q [Q] matched to points j [Q] with similarities s [Q]: where a point is
+    claimed several times the most similar keypoint keeps it (the first on a tie)."""
     best_first = np.lexsort((-s, j))
     first = np.ones(len(q), bool)
     first[1:] = j[best_first][1:] != j[best_first][:-1]

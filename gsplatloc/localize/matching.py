@@ -36,21 +36,10 @@ Backend = Literal["auto", "cpp", "torch"]
 def _use_cpp(backend: Backend, desc: torch.Tensor, targets: torch.Tensor) -> bool:
     """Whether the compiled search serves (``auto``: CPU float32 inputs and the extension
     loads; ``cpp``: required, with a clear error)."""
-    if backend not in ("auto", "cpp", "torch"):
-        raise ValueError(f"matching backend must be 'auto', 'cpp' or 'torch', not {backend!r}")
-    if backend == "torch":
-        return False
-    fits = desc.device.type == targets.device.type == "cpu" and desc.dtype == targets.dtype == torch.float32
-    from ..render.cpp_backend import cpp_status
+    from ..render.cpp_backend import use_compiled
 
-    if backend == "cpp":
-        if not fits:
-            raise ValueError("matching backend='cpp' needs float32 CPU descriptors and targets")
-        ok, why = cpp_status()
-        if not ok:
-            raise RuntimeError(why)
-        return True
-    return fits and cpp_status()[0]
+    fits = desc.device.type == targets.device.type == "cpu" and desc.dtype == targets.dtype == torch.float32
+    return use_compiled(backend, fits, "matching backend='cpp' needs float32 CPU descriptors and targets")
 
 
 def nearest_neighbours(desc: torch.Tensor, targets: torch.Tensor, chunk: int = 8192,

@@ -292,18 +292,10 @@ def _terms_cpp(level: _Level, pose, k: float, n_par: int, jacobian: bool) -> _Te
 
 def _use_cpp(cfg: WarpConfig, device: torch.device, dtype: torch.dtype) -> bool:
     """Whether levels on ``device`` in ``dtype`` are evaluated by the compiled kernel."""
-    if cfg.backend == "torch":
-        return False
-    from ..render.cpp_backend import cpp_status
+    from ..render.cpp_backend import use_compiled
 
-    if cfg.backend == "cpp":
-        if device.type != "cpu" or dtype != torch.float64:
-            raise ValueError("WarpConfig.backend='cpp' needs CPU tensors (the warp runs in float64 there)")
-        ok, why = cpp_status()
-        if not ok:
-            raise RuntimeError(why)
-        return True
-    return device.type == "cpu" and dtype == torch.float64 and cpp_status()[0]
+    return use_compiled(cfg.backend, device.type == "cpu" and dtype == torch.float64,
+                        "WarpConfig.backend='cpp' needs CPU tensors (the warp runs in float64 there)")
 
 
 def _penalized(terms: _Terms, num_pixels: int, channels: int, k: float) -> float:

@@ -56,21 +56,14 @@ def ssim(x: Tensor, y: Tensor, window: int = 11, backend: str = "auto") -> Tenso
     if min(x.shape[0], x.shape[1]) <= window // 2:
         raise ValueError(f"ssim: the image ({x.shape[1]}x{x.shape[0]}) must be larger than window // 2 = "
                          f"{window // 2}")
-    if backend not in ("auto", "torch", "cpp"):
-        raise ValueError(f"ssim backend {backend!r}: expected auto, torch or cpp")
-    k = gaussian_window(window, 1.5, x.dtype, x.device)
-    if backend != "torch":
-        usable = (x.device.type == "cpu" and y.device.type == "cpu" and x.dtype == y.dtype
-                  and x.dtype in (torch.float32, torch.float64) and not (y.requires_grad and torch.is_grad_enabled()))
-        from ..render.cpp_backend import cpp_status, ssim_cpp
+    from ..render.cpp_backend import ssim_cpp, use_compiled
 
-        if backend == "cpp":
-            if not usable:
-                raise ValueError("ssim backend 'cpp' needs float CPU images of one dtype and no gradient for y")
-            return ssim_cpp(x, y, k)
-        if usable and cpp_status()[0]:
-            return ssim_cpp(x, y, k)
-    return _ssim_torch(x, y, k)
+    usable = (x.device.type == "cpu" and y.device.type == "cpu" and x.dtype == y.dtype
+              and x.dtype in (torch.float32, torch.float64) and not (y.requires_grad and torch.is_grad_enabled()))
+    compiled = use_compiled(backend, usable, "ssim backend 'cpp' needs float CPU images of one dtype and no "
+                            "gradient for y")
+    k = gaussian_window(window, 1.5, x.dtype, x.device)
+    return ssim_cpp(x, y, k) if compiled else _ssim_torch(x, y, k)
 
 
 def _ssim_torch(x: Tensor, y: Tensor, k: Tensor) -> Tensor:

@@ -51,8 +51,8 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-__all__ = ["CACHE_ENV", "FUSED_PROJECTION", "cpp_status", "composite_cpp", "load_extension",
-           "nearest_top2", "project_cpp", "ssim_cpp", "warp_terms"]
+__all__ = ["CACHE_ENV", "FUSED_PROJECTION", "cpp_status", "composite_cpp", "guided_best", "load_extension",
+           "nearest_top2", "project_cpp", "ssim_cpp", "use_compiled", "warp_terms"]
 
 #: environment variable: cache root (default ~/.cache/gsplatloc)
 CACHE_ENV = "GSPLATLOC_CACHE_DIR"
@@ -176,6 +176,25 @@ def cpp_status() -> tuple[bool, str]:
                 warnings.warn(f"gsplatloc: {_state['why']}; using the PyTorch backend",
                               RuntimeWarning, stacklevel=3)
         return _state["ext"] is not None, _state["why"]
+
+
+def use_compiled(backend: str, fits: bool, why_not: str, reference: str = "torch") -> bool:
+    """Whether a kernel with a compiled and a reference path runs compiled. ``backend``:
+    "auto" (compiled where the inputs fit, ``fits``, and the extension loads), "cpp"
+    (required: ValueError(``why_not``) where the inputs do not fit, RuntimeError where the
+    extension does not load) or ``reference`` (the reference path); else ValueError."""
+    if backend not in ("auto", "cpp", reference):
+        raise ValueError(f"backend {backend!r}: expected 'auto', 'cpp' or {reference!r}")
+    if backend == reference:
+        return False
+    if backend == "cpp":
+        if not fits:
+            raise ValueError(why_not)
+        ok, why = cpp_status()
+        if not ok:
+            raise RuntimeError(why)
+        return True
+    return fits and cpp_status()[0]
 
 
 def _ext():
@@ -358,6 +377,18 @@ def nearest_top2(desc: Tensor, targets: Tensor, second: bool) -> tuple[Tensor, T
     reference)."""
     arg, best, sec = _ext().nearest_top2(desc, targets, bool(second))
     return arg, best, sec if second else None
+
+
+def guided_best(kp_uv, kp_desc: Tensor, pt_uv, pt_desc: Tensor, radius: float, max_candidates: int):
+    """Fine's guided matching, compiled: for keypoints (pixels kp_uv [K,2], descriptors
+    [K,D] float32) and projected points (pt_uv [M,2], [M,D]), among the at most
+    ``max_candidates`` points nearest to each keypoint closer than ``radius`` px, the most
+    similar: numpy (index [K] int64, -1 = none; similarity [K]; second-best similarity
+    [K], -2 = none) (see ``gsplatloc.localize.guided.guided_matches``)."""
+    kp = torch.as_tensor(kp_uv, dtype=torch.float64)
+    pt = torch.as_tensor(pt_uv, dtype=torch.float64)
+    j, s1, s2 = _ext().guided_best(kp, kp_desc, pt, pt_desc, float(radius), int(max_candidates))
+    return j.numpy(), s1.numpy(), s2.numpy()
 
 
 class _SsimCpp(torch.autograd.Function):

@@ -11,7 +11,11 @@ from gsplatloc.geometry import rotation_from_axis_angle
 from gsplatloc.localize import Localizer, LocalizerConfig
 from gsplatloc.localize.guided import guided_matches, project_points
 from gsplatloc.mapping import GaussianMap
+from gsplatloc.render.cpp_backend import cpp_status
 from helpers import pose_errors
+
+BACKENDS = ["python", pytest.param("cpp", marks=pytest.mark.skipif(not cpp_status()[0],
+                                                                   reason="compiled CPU backend unavailable"))]
 
 K = np.array([[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]])
 
@@ -42,36 +46,74 @@ def _unit(n, d=16, seed=0):
     return F.normalize(torch.randn(n, d, generator=torch.Generator().manual_seed(seed)), dim=-1)
 
 
-def test_guided_matches_only_look_within_the_radius():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_guided_matches_only_look_within_the_radius(backend):
     desc = _unit(3)
     kp_uv = np.array([[10.0, 10], [50, 50], [90, 20]])
     # point 0 = keypoint 0's descriptor 3 px away; point 1 = keypoint 1's descriptor but
     # 30 px away; point 2 near keypoint 1 with a random descriptor
     pt_uv = np.array([[13.0, 10], [80, 50], [51, 50]])
     pt_desc = torch.stack([desc[0], desc[1], _unit(1, seed=5)[0]])
-    q, j, s = guided_matches(kp_uv, desc, pt_uv, pt_desc, radius=8.0, min_similarity=0.9)
+    q, j, s = guided_matches(kp_uv, desc, pt_uv, pt_desc, radius=8.0, min_similarity=0.9, backend=backend)
     assert q.tolist() == [0] and j.tolist() == [0] and s[0] == pytest.approx(1.0, abs=1e-5)
-    q, j, _ = guided_matches(kp_uv, desc, pt_uv, pt_desc, radius=40.0, min_similarity=0.9)
+    q, j, _ = guided_matches(kp_uv, desc, pt_uv, pt_desc, radius=40.0, min_similarity=0.9, backend=backend)
     assert sorted(zip(q.tolist(), j.tolist())) == [(0, 0), (1, 1)]
 
 
-def test_guided_matches_ratio_and_one_to_one():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_guided_matches_ratio_and_one_to_one(backend):
     base = _unit(1)[0]
     near = F.normalize(base + 0.05 * _unit(1, seed=1)[0], dim=0)
     kp_desc = torch.stack([base, near])
     kp_uv = np.array([[10.0, 10], [12, 10]])
     # one point: both keypoints want it, the more similar one keeps it
-    q, j, _ = guided_matches(kp_uv, kp_desc, np.array([[11.0, 10]]), base[None], radius=5.0, min_similarity=0.5)
+    q, j, _ = guided_matches(kp_uv, kp_desc, np.array([[11.0, 10]]), base[None], radius=5.0, min_similarity=0.5,
+                             backend=backend)
     assert q.tolist() == [0] and j.tolist() == [0]
     # two nearly identical points: the ratio test rejects the ambiguous keypoint
     pts = torch.stack([base, F.normalize(base + 0.01 * _unit(1, seed=2)[0], dim=0)])
     pt_uv = np.array([[10.0, 11], [10, 9]])
-    q, _, _ = guided_matches(kp_uv[1:], kp_desc[1:], pt_uv, pts, radius=5.0, min_similarity=0.5, ratio=0.8)
+    q, _, _ = guided_matches(kp_uv[1:], kp_desc[1:], pt_uv, pts, radius=5.0, min_similarity=0.5, ratio=0.8,
+                             backend=backend)
     assert len(q) == 0
-    q, _, _ = guided_matches(kp_uv[1:], kp_desc[1:], pt_uv, pts, radius=5.0, min_similarity=0.5, ratio=None)
+    q, _, _ = guided_matches(kp_uv[1:], kp_desc[1:], pt_uv, pts, radius=5.0, min_similarity=0.5, ratio=None,
+                             backend=backend)
     assert len(q) == 1
-    e = guided_matches(np.zeros((0, 2)), kp_desc[:0], pt_uv, pts, radius=5.0)
+    e = guided_matches(np.zeros((0, 2)), kp_desc[:0], pt_uv, pts, radius=5.0, backend=backend)
     assert all(len(a) == 0 for a in e)
+
+
+@pytest.mark.skipif(not cpp_status()[0], reason="compiled CPU backend unavailable")
+@pytest.mark.parametrize("radius,n_pts,cands", [(24.0, 45000, 16), (4.0, 45000, 16), (12.0, 3000, 16),
+                                                 (30.0, 20000, 3), (7.0, 500, 1), (2000.0, 300, 16)])
+def test_compiled_guided_matching_agrees_with_the_kdtree_reference(radius, n_pts, cands):
+    """Random keypoints and points over a 640 x 360 image (some keypoints outside it):
+    the compiled grid search takes the same candidates and answers as the cKDTree path."""
+    rng = np.random.default_rng(int(radius) + n_pts)
+    kp_uv = rng.uniform([-30, -30], [670, 390], (2000, 2))
+    pt_uv = rng.uniform([0, 0], [640, 360], (n_pts, 2))
+    kp_desc, pt_desc = _unit(2000, 64, 1), _unit(n_pts, 64, 2)
+    # a share of the keypoints have a true point nearby, the rest only random ones
+    n = min(600, n_pts // 2)
+    true = rng.choice(n_pts, n, replace=False)
+    kp_uv[:n] = pt_uv[true] + rng.normal(0, min(radius, 20.0) / 4, (n, 2))
+    kp_desc[:n] = F.normalize(pt_desc[true] + 0.4 * _unit(n, 64, 3), dim=-1)
+    for kw in ({"min_similarity": 0.5}, {"min_similarity": -1.0}, {"min_similarity": 0.3, "ratio": 0.9}):
+        a = guided_matches(kp_uv, kp_desc, pt_uv, pt_desc, radius, cands, backend="python", **kw)
+        b = guided_matches(kp_uv, kp_desc, pt_uv, pt_desc, radius, cands, backend="cpp", **kw)
+        assert len(a[0]) > 0
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        np.testing.assert_allclose(a[2], b[2], atol=1e-6)
+
+
+def test_guided_matching_backend_errors():
+    d = _unit(2)
+    with pytest.raises(ValueError, match="backend"):
+        guided_matches(np.zeros((2, 2)), d, np.zeros((2, 2)), d, 5.0, backend="torch")
+    if cpp_status()[0]:
+        with pytest.raises(ValueError, match="float32"):
+            guided_matches(np.zeros((2, 2)), d.double(), np.zeros((2, 2)), d.double(), 5.0, backend="cpp")
 
 
 def _perturbed(f, rng, cm=5.0, deg=1.0):

@@ -112,7 +112,7 @@ def test_non_contiguous_inputs_and_empty_sets():
 
 def test_backend_errors_are_clear():
     desc, targets = _unit(4, 8, 13), _unit(9, 8, 14)
-    with pytest.raises(ValueError, match="backend must be"):
+    with pytest.raises(ValueError, match="backend"):
         nearest_neighbours(desc, targets, backend="numba")
     with pytest.raises(ValueError, match="float32 CPU"):
         nearest_neighbours(desc.double(), targets.double(), backend="cpp")

@@ -20,6 +20,7 @@
 
 #include <omp.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <vector>
@@ -177,4 +178,136 @@ std::vector<torch::Tensor> nearest_top2(const torch::Tensor& desc, const torch::
     }
   });
   return {arg, best, sec};
+}
+
+// Fine's pose-guided matching (gsplatloc/localize/guided.py, whose cKDTree path is the
+// reference): for every keypoint, among the at most `max_candidates` projected points
+// nearest to it at a distance below `radius` px, the most similar one (dot product of
+// the descriptors; a tie keeps the nearer point), its similarity and the second-best
+// similarity among those candidates. Points are binned once into a grid; a keypoint
+// visits rings of cells outwards from its own while they can hold a nearer point. Threads: OpenMP
+// over keypoints; each keypoint's answer depends on nothing else (deterministic).
+// Returns j [K] (index into pt_uv, -1: no candidate), s1 [K], s2 [K] (-2: none).
+std::vector<torch::Tensor> guided_best(const torch::Tensor& kp_uv, const torch::Tensor& kp_desc,
+                                       const torch::Tensor& pt_uv, const torch::Tensor& pt_desc, double radius,
+                                       int64_t max_candidates) {
+  TORCH_CHECK(kp_uv.device().is_cpu() && pt_uv.device().is_cpu() && kp_uv.scalar_type() == torch::kFloat64 &&
+                  pt_uv.scalar_type() == torch::kFloat64,
+              "guided_best: pixel coordinates must be float64 CPU tensors");
+  TORCH_CHECK(kp_desc.device().is_cpu() && pt_desc.device().is_cpu() && kp_desc.scalar_type() == torch::kFloat32 &&
+                  pt_desc.scalar_type() == torch::kFloat32,
+              "guided_best: descriptors must be float32 CPU tensors");
+  TORCH_CHECK(kp_uv.dim() == 2 && kp_uv.size(1) == 2 && pt_uv.dim() == 2 && pt_uv.size(1) == 2,
+              "guided_best: pixels must be [K,2] and [M,2]");
+  TORCH_CHECK(kp_desc.dim() == 2 && pt_desc.dim() == 2 && kp_desc.size(0) == kp_uv.size(0) &&
+                  pt_desc.size(0) == pt_uv.size(0) && kp_desc.size(1) == pt_desc.size(1),
+              "guided_best: descriptors [K,D] and [M,D] matching the pixels");
+  TORCH_CHECK(radius > 0 && std::isfinite(radius), "guided_best: radius must be positive");
+  TORCH_CHECK(max_candidates >= 1 && max_candidates <= 256, "guided_best: 1 to 256 candidates");
+  const int64_t K = kp_uv.size(0), M = pt_uv.size(0), D = kp_desc.size(1);
+  auto jt = torch::full({K}, -1, torch::kInt64);
+  auto s1t = torch::full({K}, -2.0, torch::kFloat32);
+  auto s2t = torch::full({K}, -2.0, torch::kFloat32);
+  if (K == 0 || M == 0) return {jt, s1t, s2t};
+  auto kuv = kp_uv.contiguous(), puv = pt_uv.contiguous(), kd = kp_desc.contiguous(), pd = pt_desc.contiguous();
+  const double* ku = kuv.data_ptr<double>();
+  const double* pu = puv.data_ptr<double>();
+  const float* kdp = kd.data_ptr<float>();
+  const float* pdp = pd.data_ptr<float>();
+
+  // grid over the points' bounding box, ~4 points per cell (at most ~4M cells); a
+  // keypoint visits rings of cells around its own until the nearest a ring can hold is
+  // beyond the radius or beyond the farthest of its max_candidates nearest so far
+  double u0 = INFINITY, v0 = INFINITY, u1 = -INFINITY, v1 = -INFINITY;
+  for (int64_t i = 0; i < M; ++i) {
+    const double u = pu[2 * i], v = pu[2 * i + 1];
+    TORCH_CHECK(std::isfinite(u) && std::isfinite(v), "guided_best: non-finite point pixel");
+    u0 = std::min(u0, u), u1 = std::max(u1, u), v0 = std::min(v0, v), v1 = std::max(v1, v);
+  }
+  const double area = std::max(u1 - u0, 1.0) * std::max(v1 - v0, 1.0);
+  const double cell = std::max({std::sqrt(4.0 * area / M), std::sqrt(area / 4.0e6), (u1 - u0) / 2048.0,
+                                (v1 - v0) / 2048.0, 1e-6});
+  const int64_t nx = static_cast<int64_t>((u1 - u0) / cell) + 1, ny = static_cast<int64_t>((v1 - v0) / cell) + 1;
+  std::vector<int64_t> start(nx * ny + 1, 0), order(M);
+  std::vector<int64_t> cell_of(M);
+  for (int64_t i = 0; i < M; ++i) {
+    const int64_t cx = std::min(nx - 1, static_cast<int64_t>((pu[2 * i] - u0) / cell));
+    const int64_t cy = std::min(ny - 1, static_cast<int64_t>((pu[2 * i + 1] - v0) / cell));
+    cell_of[i] = cy * nx + cx;
+    ++start[cell_of[i] + 1];
+  }
+  for (int64_t c = 0; c < nx * ny; ++c) start[c + 1] += start[c];
+  {
+    std::vector<int64_t> fill(start.begin(), start.end() - 1);
+    for (int64_t i = 0; i < M; ++i) order[fill[cell_of[i]]++] = i;  // ascending index within a cell
+  }
+  const double r2 = radius * radius;
+  const int kmax = static_cast<int>(std::min<int64_t>(max_candidates, M));
+  const int64_t max_ring = static_cast<int64_t>(std::ceil(radius / cell)) + 1;
+  auto pj = jt.data_ptr<int64_t>();
+  auto ps1 = s1t.data_ptr<float>();
+  auto ps2 = s2t.data_ptr<float>();
+
+#pragma omp parallel
+  {
+    std::vector<double> cd(kmax + 1);
+    std::vector<int64_t> ci(kmax + 1);
+#pragma omp for schedule(dynamic, 64)
+    for (int64_t k = 0; k < K; ++k) {
+      const double u = ku[2 * k], v = ku[2 * k + 1];
+      if (!std::isfinite(u) || !std::isfinite(v)) continue;
+      // no point can lie within the radius of a keypoint that far from the bounding box
+      const double gu = std::max({u0 - u, u - u1, 0.0}), gv = std::max({v0 - v, v - v1, 0.0});
+      if (gu * gu + gv * gv >= r2) continue;
+      const int64_t cx = static_cast<int64_t>(std::floor((u - u0) / cell));
+      const int64_t cy = static_cast<int64_t>(std::floor((v - v0) / cell));
+      int n = 0;  // candidates kept, sorted by (distance, index)
+      auto visit = [&](int64_t x, int64_t y) {
+        if (x < 0 || y < 0 || x >= nx || y >= ny) return;
+        const int64_t c = y * nx + x;
+        for (int64_t o = start[c]; o < start[c + 1]; ++o) {
+          const int64_t i = order[o];
+          const double du = pu[2 * i] - u, dv = pu[2 * i + 1] - v, d2 = du * du + dv * dv;
+          if (!(d2 < r2)) continue;
+          if (n == kmax && !(d2 < cd[n - 1] || (d2 == cd[n - 1] && i < ci[n - 1]))) continue;
+          int p = n < kmax ? n++ : n - 1;
+          while (p > 0 && (cd[p - 1] > d2 || (cd[p - 1] == d2 && ci[p - 1] > i))) {
+            cd[p] = cd[p - 1], ci[p] = ci[p - 1];
+            --p;
+          }
+          cd[p] = d2, ci[p] = i;
+        }
+      };
+      for (int64_t ring = 0; ring <= max_ring; ++ring) {
+        // every point of this ring's cells is at least (ring - 1) cells away
+        const double near = std::max<int64_t>(ring - 1, 0) * cell, near2 = near * near;
+        if (ring > 1 && (near2 >= r2 || (n == kmax && near2 > cd[n - 1]))) break;
+        if (cx - ring < 0 && cy - ring < 0 && cx + ring >= nx && cy + ring >= ny && ring > 0) break;
+        if (ring == 0) {
+          visit(cx, cy);
+          continue;
+        }
+        for (int64_t x = cx - ring; x <= cx + ring; ++x) visit(x, cy - ring), visit(x, cy + ring);
+        for (int64_t y = cy - ring + 1; y <= cy + ring - 1; ++y) visit(cx - ring, y), visit(cx + ring, y);
+      }
+      if (n == 0) continue;
+      const float* q = kdp + k * D;
+      float b1 = -INFINITY, b2 = -2.0f;
+      int64_t j1 = -1;
+      for (int c = 0; c < n; ++c) {
+        const float* p = pdp + ci[c] * D;
+        float dot = 0.0f;
+#pragma omp simd reduction(+ : dot)
+        for (int64_t d = 0; d < D; ++d) dot += q[d] * p[d];
+        if (dot > b1) {
+          if (j1 >= 0) b2 = std::max(b2, b1);
+          b1 = dot, j1 = ci[c];
+        } else {
+          b2 = std::max(b2, dot);
+        }
+      }
+      pj[k] = j1, ps1[k] = b1, ps2[k] = b2;
+    }
+  }
+  return {jt, s1t, s2t};
 }

@@ -1373,6 +1373,9 @@ std::vector<torch::Tensor> warp_terms(const torch::Tensor& X, const torch::Tenso
 
 // Coarse's descriptor matching (gsplatloc/localize/csrc/match_cpu.cpp).
 std::vector<torch::Tensor> nearest_top2(const torch::Tensor& desc, const torch::Tensor& targets, bool second);
+std::vector<torch::Tensor> guided_best(const torch::Tensor& kp_uv, const torch::Tensor& kp_desc,
+                                       const torch::Tensor& pt_uv, const torch::Tensor& pt_desc, double radius,
+                                       int64_t max_candidates);
 
 // The training loss's SSIM (gsplatloc/mapping/csrc/ssim_cpu.cpp).
 std::vector<torch::Tensor> ssim_forward(const torch::Tensor& x, const torch::Tensor& y, const torch::Tensor& win);
@@ -1388,6 +1391,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("project_backward", &project_backward, "projection and SH colour backward (CPU)");
   m.def("warp_terms", &warp_terms, "photometric warp: Huber sum and normal equations of one level (CPU)");
   m.def("nearest_top2", &nearest_top2, "best target, best and second similarity per query descriptor (CPU)");
+  m.def("guided_best", &guided_best, "Fine's guided matching: best of the nearest points per keypoint (CPU)");
   m.def("ssim_forward", &ssim_forward, "mean SSIM of two [H,W,C] images and the blurred moments (CPU)");
   m.def("ssim_backward", &ssim_backward, "d mean SSIM / d x (CPU)");
   m.def("num_threads", []() { return omp_get_max_threads(); });
