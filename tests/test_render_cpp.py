@@ -13,9 +13,12 @@ cores the first time on a machine).
 from __future__ import annotations
 
 import importlib
+import os
+import shutil
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -71,6 +74,25 @@ def test_checkouts_of_the_same_code_share_one_build(tmp_path, monkeypatch):
     assert cpp_backend._build_dir([b / "k.cpp"])[0] != name_a
     monkeypatch.setattr(cpp_backend.torch, "__file__", str(tmp_path / "venv2" / "torch" / "__init__.py"))
     assert cpp_backend._build_dir([a / "k.cpp"])[0] != name_a
+
+
+def test_the_pypi_ninja_builds_whatever_ninja_is_on_path(tmp_path, monkeypatch):
+    """Another ninja first on PATH (a system one: the environment not activated) is not
+    the one torch's loader runs: two ninja versions alternating on one build folder
+    rebuilt the extension every time."""
+    ninja = pytest.importorskip("ninja")
+    other = tmp_path / "bin"
+    other.mkdir()
+    fake = other / "ninja"
+    fake.write_text("#!/bin/sh\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{other}{os.pathsep}{os.environ.get('PATH', '')}")
+    assert shutil.which("ninja") == str(fake)
+    cpp_backend._ensure_ninja_on_path()
+    assert Path(shutil.which("ninja")).parent == Path(ninja.BIN_DIR)
+    before = os.environ["PATH"]
+    cpp_backend._ensure_ninja_on_path()
+    assert os.environ["PATH"] == before  # not prepended twice
 
 
 @pytest.fixture()

@@ -108,17 +108,22 @@ def _build_dir(sources: list[Path]) -> tuple[str, Path]:
 
 
 def _ensure_ninja_on_path() -> None:
-    """torch's loader runs ``ninja`` from PATH: add the PyPI package's (or this
-    interpreter's bin directory, a virtual environment not activated) when missing."""
-    if shutil.which("ninja"):
-        return
+    """torch's loader runs ``ninja`` from PATH: put the PyPI package's first (a
+    dependency, so normally there), else this interpreter's bin directory where no ninja
+    is on PATH. Always the same ninja: a system ninja of another version, found only when
+    the virtual environment is not activated, rebuilt the extension (two minutes) each
+    time the two alternated on one build folder (measured: ninja 1.11.1 and 1.13.2)."""
     try:
         import ninja
 
         bin_dir = ninja.BIN_DIR
     except (ImportError, AttributeError):
+        if shutil.which("ninja"):
+            return
         bin_dir = os.path.dirname(sys.executable)
-    os.environ["PATH"] = bin_dir + os.pathsep + os.environ.get("PATH", "")
+    path = os.environ.get("PATH", "")
+    if path.split(os.pathsep)[0] != bin_dir:
+        os.environ["PATH"] = bin_dir + os.pathsep + path
 
 
 def _staged_sources(sources: list[Path], build_dir: Path) -> list[Path]:
