@@ -87,6 +87,16 @@ class LocalizerConfig:
     fine_stop_rotation_deg: float = 0.01  # ... and rotates less than this
     fine_max_move: float = 0.1  # trust region of one Fine step: x scene extent ...
     fine_max_rotation_deg: float = 10.0  # ... and degrees
+    # Fine against landmarks re-renders the occlusion depth at each iteration's pose unless
+    # the pose moved so little that no surface point (at the render's 5th-percentile depth
+    # or farther) shifts by this many pixels of that render (1/4 of the query size): then
+    # the previous depth serves again (0: always re-render). Its occlusion test has a 5 %
+    # depth tolerance; a sub-pixel shift changes which landmarks it hides only at depth
+    # edges. Measured (first 6 queries of each dev scene): the later iterations' shifts are
+    # 0.02-0.3 px on ngp_fox (2-3 of 4 depth renders reused), 0.01-0.6 on strecha, 0.14-4
+    # on tum (1-2 reused); Fine median cm / deg the same to 0.04 cm (ngp_fox 0.156 / 0.012
+    # -> 0.155 / 0.017: one query's rotation crosses the median), ngp_fox -0.1 s per query
+    fine_depth_reuse_px: float = 0.25
     # Fine: keep its last inlier 2D-3D matches as a reprojection term in the warp (off by
     # default: Fine median on tum_fr3_cabinet 2.21 -> 1.65 cm with it, but on ngp_fox, whose
     # map renders held-out views at 32 dB, 0.21 -> 0.62: a good map's photometry beats
@@ -171,6 +181,7 @@ class LocalizerConfig:
                                "fine_reproj_error", "fine_max_move", "fine_max_rotation_deg", "warp_max_side",
                                "landmark_reproj_error", "fine_top_k", "fine_landmark_reproj_error"),
                      nonnegative=("fine_iterations", "fine_stop_translation", "fine_stop_rotation_deg", "min_opacity",
+                                  "fine_depth_reuse_px",
                                   "fine_warp_skip_margin",
                                   "geo_tolerance"),
                      unit=("ratio", "fine_min_alpha", "hypotheses_below_ratio", "verify_scale", "fine_scale",
@@ -437,11 +448,16 @@ class Localizer:
         kp_uv = kp.keypoints.detach().cpu().double().numpy()
         kp_desc = kp.descriptors.detach().cpu().float()
         R0, t0_, n_inl = R, t, diag.get("num_inliers", 0)
-        its, geo, steps = 0, None, []
+        its, geo, steps, reused = 0, None, [], 0
+        depth, rendered_at = None, None
         for i in range(cfg.fine_iterations):
             t0 = time.perf_counter()
-            out = self._render(R, t, K4, w4, h4, features=False)
-            depth = torch.where(out.alpha > 0.5, out.depth, torch.zeros_like(out.depth)).cpu().numpy()
+            if depth is None or _shift_px(rendered_at, (R, t), K4, depth) >= cfg.fine_depth_reuse_px:
+                out = self._render(R, t, K4, w4, h4, features=False)
+                depth = torch.where(out.alpha > 0.5, out.depth, torch.zeros_like(out.depth)).cpu().numpy()
+                rendered_at = (R, t)
+            else:
+                reused += 1
             t0 = timer.add("render", t0)
             vis, uv = project_points(lm_xyz, R, t, K, width, height, depth, K4)
             radius = cfg.fine_radius_px[min(i, len(cfg.fine_radius_px) - 1)] * scale
@@ -475,6 +491,7 @@ class Localizer:
                 diag["fine_rejected"] = f"verification dropped {ncc0:.3f} -> {ncc:.3f}"
                 R, t, n_inl, geo = R0, t0_, diag.get("num_inliers", 0), None
         diag["fine_iterations"] = its
+        diag["fine_depth_reused"] = reused  # iterations that took the previous occlusion depth
         diag["fine_steps"] = steps  # (landmarks visible, guided matches, PnP inliers) per iteration
         diag["fine_inliers"] = n_inl
         diag["fine_matches"] = geo
@@ -757,6 +774,20 @@ class Localizer:
             return LocalizationResult(name, False, None, None, n, tv.t, d, "non-finite pose")
         R, t = q.unroll(R, t)
         return LocalizationResult(name, True, R, t, n, tv.t, d)
+
+
+def _shift_px(a: tuple, b: tuple, K: np.ndarray, depth: np.ndarray) -> float:
+    """Upper bound (small motions) of how far, in pixels of a render with intrinsics K
+    [3,3] and depth [h,w] (0 = empty) at pose a = (R, t), a surface point at the render's
+    5th-percentile depth or farther moves when the camera goes to pose b: f (angle +
+    |centre shift| / z). inf without a surface."""
+    z = depth[depth > 0]
+    if z.size == 0:
+        return float("inf")
+    z_near = float(np.percentile(z, 5))
+    dt = float(np.linalg.norm(camera_center(*a) - camera_center(*b)))
+    ang = np.radians(rotation_angle_deg(a[0], b[0]))
+    return float(max(K[0, 0], K[1, 1]) * (ang + dt / max(z_near, 1e-12)))
 
 
 @dataclass

@@ -187,3 +187,43 @@ def test_fine_skips_the_warp_its_gate_would_undo(room_scene, room_map):
     assert kept.diagnostics["fine_warp_kept"] and not kept.diagnostics.get("fine_warp_skipped")
     assert kept.diagnostics["warp_psnr"] >= kept.diagnostics["warp_psnr_before"] - 1.0
     assert not np.allclose(kept.t, skipped.t)
+
+
+def test_shift_bound_of_the_occlusion_depth():
+    from gsplatloc.localize.localizer import _shift_px
+
+    depth = np.full((20, 25), 2.0)
+    depth[:2] = 0.0  # empty pixels do not count
+    R = np.eye(3)
+    assert _shift_px((R, np.zeros(3)), (R, np.zeros(3)), K, depth) == 0.0
+    # 0.01 rad: f 0.01 = 1 px; a 2 cm centre shift at depth 2: f 0.02 / 2 = 1 px
+    Rb = rotation_from_axis_angle(np.array([0.0, 0.01, 0.0]))
+    assert _shift_px((R, np.zeros(3)), (Rb, np.zeros(3)), K, depth) == pytest.approx(1.0, rel=1e-6)
+    assert _shift_px((R, np.zeros(3)), (R, np.array([0.02, 0, 0])), K, depth) == pytest.approx(1.0, rel=1e-6)
+    # the nearer surface counts: a tenth of the pixels at depth 1 doubles the translation part
+    depth[2:5] = 1.0
+    assert _shift_px((R, np.zeros(3)), (R, np.array([0.02, 0, 0])), K, depth) == pytest.approx(2.0, rel=1e-6)
+    assert _shift_px((R, np.zeros(3)), (R, np.zeros(3)), K, np.zeros((4, 4))) == float("inf")
+
+
+def test_fine_reuses_the_occlusion_depth_as_configured(room_map, room_scene):
+    """fine_depth_reuse_px = 0 re-renders at every step; a bound no step reaches reuses the
+    first render at every later step (and on the room, where a 2 cm move hides or shows
+    few landmarks, ends within a few millimetres of re-rendering: 1.4 mm on seed 0); the
+    default is in between."""
+    gm = room_map[0]
+    f = room_scene.queries[0]
+    img = f.load_image()
+    prior = _perturbed(f, np.random.default_rng(3), cm=2.0, deg=0.5)
+    runs = {}
+    for px in (0.0, 1e9, LocalizerConfig().fine_depth_reuse_px):
+        cfg = LocalizerConfig(fine_warp="off", fine_depth_reuse_px=px)
+        r = Localizer(gm, "cpu", cfg).localize(img, f.camera.K, variant="fine", prior=prior)
+        assert r.localized
+        runs[px] = (r.diagnostics["fine_depth_reused"], r.diagnostics["fine_iterations"],
+                    pose_errors(r.R, r.t, f.R, f.t))
+    assert runs[0.0][0] == 0
+    assert runs[1e9][1] >= 2 and runs[1e9][0] == runs[1e9][1] - 1
+    default = runs[LocalizerConfig().fine_depth_reuse_px]
+    assert 0 <= default[0] <= default[1] - 1
+    assert abs(runs[1e9][2][0] - runs[0.0][2][0]) < 5e-3, runs
