@@ -56,11 +56,12 @@ __all__ = ["CACHE_ENV", "FUSED_PROJECTION", "cpp_status", "composite_cpp", "guid
 
 #: environment variable: cache root (default ~/.cache/gsplatloc)
 CACHE_ENV = "GSPLATLOC_CACHE_DIR"
-#: the extension's sources, relative to the package folder: the renderer's two passes, the
+#: the extension's sources, relative to the package folder: the Python bindings (the one
+#: file that includes <torch/extension.h>), the renderer's two passes, the
 #: photometric warp's per-level sums (:func:`warp_terms`), Coarse's descriptor matching
 #: (:func:`nearest_top2`) and the training loss's SSIM (:func:`ssim_cpp`)
-_SOURCES = ("render/csrc/rasterize_cpu.cpp", "render/csrc/project_cpu.cpp", "localize/csrc/warp_cpu.cpp",
-            "localize/csrc/match_cpu.cpp", "mapping/csrc/ssim_cpu.cpp")
+_SOURCES = ("render/csrc/module.cpp", "render/csrc/rasterize_cpu.cpp", "render/csrc/project_cpu.cpp",
+            "localize/csrc/warp_cpu.cpp", "localize/csrc/match_cpu.cpp", "mapping/csrc/ssim_cpu.cpp")
 _CFLAGS = ("-O3", "-march=native", "-fopenmp")
 if platform.machine().lower() in ("x86_64", "amd64"):
     # the compositing loops run over 16 float lanes (one 4x4 pixel block): one AVX-512

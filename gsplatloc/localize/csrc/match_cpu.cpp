@@ -16,7 +16,7 @@
 // Threads: OpenMP over target tiles (static schedule); the merge visits the threads in
 // order: deterministic, and the same result for any thread count up to float rounding
 // (each dot is summed over D in the same order).
-#include <torch/extension.h>
+#include <torch/types.h>
 
 #include <omp.h>
 
@@ -151,32 +151,31 @@ std::vector<torch::Tensor> nearest_top2(const torch::Tensor& desc, const torch::
   auto pa = arg.data_ptr<int64_t>();
   auto pb = best.data_ptr<float>();
   auto ps = sec.data_ptr<float>();
-  at::parallel_for(0, K, 64, [&](int64_t k_begin, int64_t k_end) {
-    for (int64_t k = k_begin; k < k_end; ++k) {
-      float b = -2.0f;
-      int64_t bi = 0;
-      int64_t bt = -1, bl = -1;  // the (thread, lane) holding the best
-      for (int t = 0; t < nthreads; ++t) {
-        for (int l = 0; l < LB; ++l) {
-          const float v = states[t].best[k * LB + l];
-          const int64_t i = states[t].index[k * LB + l];
-          if (v > b || (v == b && bt >= 0 && i < bi)) {
-            b = v, bi = i, bt = t, bl = l;
-          }
+#pragma omp parallel for schedule(static)
+  for (int64_t k = 0; k < K; ++k) {
+    float b = -2.0f;
+    int64_t bi = 0;
+    int64_t bt = -1, bl = -1;  // the (thread, lane) holding the best
+    for (int t = 0; t < nthreads; ++t) {
+      for (int l = 0; l < LB; ++l) {
+        const float v = states[t].best[k * LB + l];
+        const int64_t i = states[t].index[k * LB + l];
+        if (v > b || (v == b && bt >= 0 && i < bi)) {
+          b = v, bi = i, bt = t, bl = l;
         }
       }
-      float s = -2.0f;
-      for (int t = 0; second && t < nthreads; ++t) {
-        for (int l = 0; l < LB; ++l) {
-          s = std::max(s, states[t].second[k * LB + l]);
-          if (t != bt || l != bl) s = std::max(s, states[t].best[k * LB + l]);
-        }
-      }
-      pa[k] = bi;
-      pb[k] = b;
-      ps[k] = s;
     }
-  });
+    float s = -2.0f;
+    for (int t = 0; second && t < nthreads; ++t) {
+      for (int l = 0; l < LB; ++l) {
+        s = std::max(s, states[t].second[k * LB + l]);
+        if (t != bt || l != bl) s = std::max(s, states[t].best[k * LB + l]);
+      }
+    }
+    pa[k] = bi;
+    pb[k] = b;
+    ps[k] = s;
+  }
   return {arg, best, sec};
 }
 

@@ -13,7 +13,7 @@
 //   H = sum w J J^T, g = sum w J r over valid pixels and channels (the caller divides).
 // Threads: OpenMP over pixels (static schedule), per-thread sums reduced in thread order:
 // deterministic for a given thread count.
-#include <torch/extension.h>
+#include <torch/types.h>
 
 #include <omp.h>
 

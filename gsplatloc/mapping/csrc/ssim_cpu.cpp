@@ -9,7 +9,7 @@
 // The backward applies the adjoint of the reflect-padded blur (the window is symmetric:
 // a zero-padded correlation with it, then the padding folded back onto its sources) to
 // dL/d(mu1, E[x^2], E[xy]) and combines: dx = G'(d mu1) + 2 x G'(d e11) + y G'(d e12).
-#include <torch/extension.h>
+#include <torch/types.h>
 
 #include <omp.h>
 

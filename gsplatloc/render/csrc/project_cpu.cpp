@@ -11,7 +11,7 @@
 // backward pass is the exact Jacobian of that torch code (including torch's rules at the
 // clamps: clamp_min passes the gradient at equality, min/max split it at ties), so that
 // it agrees with autograd for any incoming gradients, culled Gaussians included.
-#include <torch/extension.h>
+#include <torch/types.h>
 
 #include <algorithm>
 #include <cmath>

@@ -20,7 +20,7 @@
 // buffer, then into a per-thread buffer indexed by rank (position in the depth order),
 // reduced at the end in thread order: no atomics, and with tiles dealt round-robin
 // (static schedule) the gradients are deterministic for a given thread count.
-#include <torch/extension.h>
+#include <torch/types.h>
 
 #include <omp.h>
 #if defined(__AVX512F__) || defined(__AVX2__)
@@ -1353,46 +1353,21 @@ torch::Tensor tile_counts(const std::vector<torch::Tensor>& tensors, int64_t wid
 
 }  // namespace
 
-// Projection and SH colour, forward and backward (project_cpu.cpp).
-std::vector<torch::Tensor> project_forward(
-    const torch::Tensor& means, const torch::Tensor& quats, const torch::Tensor& scales,
-    const torch::Tensor& colors, const torch::Tensor& viewmat, const torch::Tensor& K,
-    const torch::Tensor& cam_center, int64_t sh_degree, int64_t width, int64_t height,
-    double near_plane, double far_plane, double eps2d);
-std::vector<torch::Tensor> project_backward(
-    const torch::Tensor& means, const torch::Tensor& quats, const torch::Tensor& scales,
-    const torch::Tensor& colors, const torch::Tensor& viewmat, const torch::Tensor& K,
-    const torch::Tensor& cam_center, int64_t sh_degree, int64_t width, int64_t height,
-    double near_plane, double far_plane, double eps2d, const torch::Tensor& g_means2d,
-    const torch::Tensor& g_conics, const torch::Tensor& g_depths, const torch::Tensor& g_rgb);
-
-// The photometric warp's per-level sums (gsplatloc/localize/csrc/warp_cpu.cpp).
-std::vector<torch::Tensor> warp_terms(const torch::Tensor& X, const torch::Tensor& ref, const torch::Tensor& query,
-                                      const torch::Tensor& K, const torch::Tensor& R, const torch::Tensor& t,
-                                      const torch::Tensor& ab, double huber, int64_t n_par, bool jacobian);
-
-// Coarse's descriptor matching (gsplatloc/localize/csrc/match_cpu.cpp).
-std::vector<torch::Tensor> nearest_top2(const torch::Tensor& desc, const torch::Tensor& targets, bool second);
-std::vector<torch::Tensor> guided_best(const torch::Tensor& kp_uv, const torch::Tensor& kp_desc,
-                                       const torch::Tensor& pt_uv, const torch::Tensor& pt_desc, double radius,
-                                       int64_t max_candidates);
-
-// The training loss's SSIM (gsplatloc/mapping/csrc/ssim_cpu.cpp).
-std::vector<torch::Tensor> ssim_forward(const torch::Tensor& x, const torch::Tensor& y, const torch::Tensor& win);
-torch::Tensor ssim_backward(const torch::Tensor& x, const torch::Tensor& y, const torch::Tensor& win,
-                            const torch::Tensor& blurred, double grad);
-
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &forward, "composite forward (CPU)");
-  m.def("backward", &backward, "composite backward (CPU)");
-  m.def("tile_counts", &tile_counts, "tile list lengths");
-  m.def("depth_order", &depth_order, "active indices sorted by depth (stable)");
-  m.def("project_forward", &project_forward, "projection and SH colour forward (CPU)");
-  m.def("project_backward", &project_backward, "projection and SH colour backward (CPU)");
-  m.def("warp_terms", &warp_terms, "photometric warp: Huber sum and normal equations of one level (CPU)");
-  m.def("nearest_top2", &nearest_top2, "best target, best and second similarity per query descriptor (CPU)");
-  m.def("guided_best", &guided_best, "Fine's guided matching: best of the nearest points per keypoint (CPU)");
-  m.def("ssim_forward", &ssim_forward, "mean SSIM of two [H,W,C] images and the blurred moments (CPU)");
-  m.def("ssim_backward", &ssim_backward, "d mean SSIM / d x (CPU)");
-  m.def("num_threads", []() { return omp_get_max_threads(); });
+// Entry points, bound to Python in module.cpp.
+std::vector<torch::Tensor> composite_forward(const std::vector<torch::Tensor>& tensors, int64_t width,
+                                             int64_t height, int64_t feat_rows) {
+  return forward(tensors, width, height, feat_rows);
 }
+std::vector<torch::Tensor> composite_backward(const std::vector<torch::Tensor>& tensors, int64_t width,
+                                              int64_t height, const torch::Tensor& g_base,
+                                              const torch::Tensor& g_feat,
+                                              const std::vector<torch::Tensor>& saved) {
+  return backward(tensors, width, height, g_base, g_feat, saved);
+}
+torch::Tensor composite_tile_counts(const std::vector<torch::Tensor>& tensors, int64_t width, int64_t height) {
+  return tile_counts(tensors, width, height);
+}
+torch::Tensor composite_depth_order(const torch::Tensor& depths, const torch::Tensor& active) {
+  return depth_order(depths, active);
+}
+int64_t omp_threads() { return omp_get_max_threads(); }
