@@ -107,6 +107,29 @@ def test_compiled_guided_matching_agrees_with_the_kdtree_reference(radius, n_pts
         np.testing.assert_allclose(a[2], b[2], atol=1e-6)
 
 
+@pytest.mark.skipif(not cpp_status()[0], reason="compiled CPU backend unavailable")
+def test_compiled_guided_matching_skips_non_finite_pixels():
+    rng = np.random.default_rng(7)
+    kp_uv = rng.uniform(0, 100, (300, 2))
+    pt_uv = rng.uniform(0, 100, (500, 2))
+    kp_desc, pt_desc = _unit(300, 16, 8), _unit(500, 16, 9)
+    bad = np.zeros(500, bool)
+    bad[::7] = True
+    pt_bad = pt_uv.copy()
+    pt_bad[bad] = [np.nan, np.inf]
+    kp_bad = kp_uv.copy()
+    kp_bad[:5] = np.nan
+    q, j, s = guided_matches(kp_bad, kp_desc, pt_bad, pt_desc, 10.0, min_similarity=-1.0, backend="cpp")
+    keep = np.nonzero(~bad)[0]
+    q2, j2, s2 = guided_matches(kp_uv[5:], kp_desc[5:], pt_uv[keep], pt_desc[torch.from_numpy(keep)], 10.0,
+                                min_similarity=-1.0, backend="cpp")
+    assert len(q) > 100
+    np.testing.assert_array_equal(q, q2 + 5)
+    np.testing.assert_array_equal(j, keep[j2])
+    none = guided_matches(kp_uv, kp_desc, np.full((4, 2), np.nan), pt_desc[:4], 10.0, backend="cpp")
+    assert all(len(a) == 0 for a in none)
+
+
 def test_guided_matching_backend_errors():
     d = _unit(2)
     with pytest.raises(ValueError, match="backend"):

@@ -186,6 +186,7 @@ std::vector<torch::Tensor> nearest_top2(const torch::Tensor& desc, const torch::
 // similarity among those candidates. Points are binned once into a grid; a keypoint
 // visits rings of cells outwards from its own while they can hold a nearer point. Threads: OpenMP
 // over keypoints; each keypoint's answer depends on nothing else (deterministic).
+// Keypoints or points with a non-finite pixel take part in nothing.
 // Returns j [K] (index into pt_uv, -1: no candidate), s1 [K], s2 [K] (-2: none).
 std::vector<torch::Tensor> guided_best(const torch::Tensor& kp_uv, const torch::Tensor& kp_desc,
                                        const torch::Tensor& pt_uv, const torch::Tensor& pt_desc, double radius,
@@ -217,19 +218,27 @@ std::vector<torch::Tensor> guided_best(const torch::Tensor& kp_uv, const torch::
   // grid over the points' bounding box, ~4 points per cell (at most ~4M cells); a
   // keypoint visits rings of cells around its own until the nearest a ring can hold is
   // beyond the radius or beyond the farthest of its max_candidates nearest so far
+  // (a point with a non-finite pixel is no candidate of any keypoint)
   double u0 = INFINITY, v0 = INFINITY, u1 = -INFINITY, v1 = -INFINITY;
+  int64_t n_finite = 0;
   for (int64_t i = 0; i < M; ++i) {
     const double u = pu[2 * i], v = pu[2 * i + 1];
-    TORCH_CHECK(std::isfinite(u) && std::isfinite(v), "guided_best: non-finite point pixel");
+    if (!(std::isfinite(u) && std::isfinite(v))) continue;
+    ++n_finite;
     u0 = std::min(u0, u), u1 = std::max(u1, u), v0 = std::min(v0, v), v1 = std::max(v1, v);
   }
+  if (n_finite == 0) return {jt, s1t, s2t};
   const double area = std::max(u1 - u0, 1.0) * std::max(v1 - v0, 1.0);
-  const double cell = std::max({std::sqrt(4.0 * area / M), std::sqrt(area / 4.0e6), (u1 - u0) / 2048.0,
+  const double cell = std::max({std::sqrt(4.0 * area / n_finite), std::sqrt(area / 4.0e6), (u1 - u0) / 2048.0,
                                 (v1 - v0) / 2048.0, 1e-6});
   const int64_t nx = static_cast<int64_t>((u1 - u0) / cell) + 1, ny = static_cast<int64_t>((v1 - v0) / cell) + 1;
   std::vector<int64_t> start(nx * ny + 1, 0), order(M);
   std::vector<int64_t> cell_of(M);
   for (int64_t i = 0; i < M; ++i) {
+    if (!(std::isfinite(pu[2 * i]) && std::isfinite(pu[2 * i + 1]))) {
+      cell_of[i] = -1;
+      continue;
+    }
     const int64_t cx = std::min(nx - 1, static_cast<int64_t>((pu[2 * i] - u0) / cell));
     const int64_t cy = std::min(ny - 1, static_cast<int64_t>((pu[2 * i + 1] - v0) / cell));
     cell_of[i] = cy * nx + cx;
@@ -238,7 +247,8 @@ std::vector<torch::Tensor> guided_best(const torch::Tensor& kp_uv, const torch::
   for (int64_t c = 0; c < nx * ny; ++c) start[c + 1] += start[c];
   {
     std::vector<int64_t> fill(start.begin(), start.end() - 1);
-    for (int64_t i = 0; i < M; ++i) order[fill[cell_of[i]]++] = i;  // ascending index within a cell
+    for (int64_t i = 0; i < M; ++i)
+      if (cell_of[i] >= 0) order[fill[cell_of[i]]++] = i;  // ascending index within a cell
   }
   const double r2 = radius * radius;
   const int kmax = static_cast<int>(std::min<int64_t>(max_candidates, M));
