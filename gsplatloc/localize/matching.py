@@ -6,7 +6,8 @@ optional here). Fine: query keypoints against a rendered feature map.
 
 On CPU float32 tensors the search runs in the compiled extension
 (``gsplatloc.render.cpp_backend.nearest_top2``: one pass, no [K, N] similarity matrix;
-1000 x 75k 64-D descriptors 0.16 -> 0.063 s on 2 cores, the same matches); the PyTorch
+1000 x 75k 64-D descriptors 0.31 -> 0.073 s on 2 cores, the same matches,
+``benchmarks/matching_bench.py``); the PyTorch
 path is the reference and serves CUDA.
 """
 from __future__ import annotations

@@ -13,16 +13,20 @@ Two compiled passes, each forward and backward behind one
   ``csrc/rasterize_cpu.cpp``; OpenMP over 16x16 tiles).
 
 The same extension carries the photometric warp's per-level sums (:func:`warp_terms`,
-``gsplatloc/localize/csrc/warp_cpu.cpp``), used by :mod:`gsplatloc.localize.warp`, and
-the training loss's SSIM (:func:`ssim_cpp`, ``gsplatloc/mapping/csrc/ssim_cpu.cpp``), used
-by :func:`gsplatloc.mapping.losses.ssim`.
+``gsplatloc/localize/csrc/warp_cpu.cpp``), used by :mod:`gsplatloc.localize.warp`, the
+localizer's two matching searches (:func:`nearest_top2` and :func:`guided_best`,
+``gsplatloc/localize/csrc/match_cpu.cpp``), used by :mod:`gsplatloc.localize.matching`
+and :mod:`gsplatloc.localize.guided`, and the training loss's SSIM (:func:`ssim_cpp`,
+``gsplatloc/mapping/csrc/ssim_cpu.cpp``), used by :func:`gsplatloc.mapping.losses.ssim`;
+its Python bindings are ``csrc/module.cpp``. Each caller picks the compiled or its
+reference path by :func:`use_compiled`.
 
 Same semantics as the torch backend (:mod:`.projection`, :mod:`.sh`, :mod:`.composite`,
 :mod:`.tiles`): the outputs agree to float rounding (radii and visibility exactly, but
 for a 3-sigma radius within rounding of an integer).
 
 The extension is compiled on first use with ``torch.utils.cpp_extension.load`` (ninja,
-a C++ compiler with OpenMP; ~0.5-2 minutes, once per machine) into
+a C++ compiler with OpenMP; ~0.5-1.2 minutes, once per machine) into
 ``~/.cache/gsplatloc/torch_extensions/`` (``GSPLATLOC_CACHE_DIR`` overrides the
 ``~/.cache/gsplatloc`` part), in a directory keyed by the sources, the flags, the
 torch version and the CPU (the code is built with ``-march=native``), so that a home
@@ -57,9 +61,10 @@ __all__ = ["CACHE_ENV", "FUSED_PROJECTION", "cpp_status", "composite_cpp", "guid
 #: environment variable: cache root (default ~/.cache/gsplatloc)
 CACHE_ENV = "GSPLATLOC_CACHE_DIR"
 #: the extension's sources, relative to the package folder: the Python bindings (the one
-#: file that includes <torch/extension.h>), the renderer's two passes, the
+#: file with pybind11's headers, <torch/python.h>), the renderer's two passes, the
 #: photometric warp's per-level sums (:func:`warp_terms`), Coarse's descriptor matching
-#: (:func:`nearest_top2`) and the training loss's SSIM (:func:`ssim_cpp`)
+#: and Fine's guided matching (:func:`nearest_top2`, :func:`guided_best`) and the training
+#: loss's SSIM (:func:`ssim_cpp`)
 _SOURCES = ("render/csrc/module.cpp", "render/csrc/rasterize_cpu.cpp", "render/csrc/project_cpu.cpp",
             "localize/csrc/warp_cpu.cpp", "localize/csrc/match_cpu.cpp", "mapping/csrc/ssim_cpu.cpp")
 _CFLAGS = ("-O3", "-march=native", "-fopenmp")
