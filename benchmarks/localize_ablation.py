@@ -7,7 +7,7 @@ WarpConfig / PnPConfig fields), plus an optional ``"variants"`` list (default co
 ``'{"fine_warp": "off"}' '{"fine_landmark_reproj_error": 3.0, "fine_landmark_ratio": 0.95}'``;
 none = the defaults. Prints one JSON line per config: per variant the median translation
 (cm = scene units x 100), median rotation (deg), localized count and median seconds per
-query, and per query (translation cm of each variant, Fine's aligned-render PSNR when the
+query, and per query (translation cm and rotation deg of each variant, Fine's aligned-render PSNR when the
 warp gate ran).
 """
 from __future__ import annotations
@@ -45,6 +45,7 @@ def run_config(gm: GaussianMap, scene, images: list, cfg: dict) -> dict:
             errs[v].append((100 * dt, dr))
             times[v].append(r.timing.get("total", 0.0))
             row[v] = round(100 * dt, 3)
+            row[v + "_deg"] = round(dr, 3)
         if "fine" in rs and "warp_psnr" in rs["fine"].diagnostics:
             row["fine_warp_psnr"] = round(rs["fine"].diagnostics["warp_psnr"], 2)
         per_query.append(row)

@@ -68,6 +68,8 @@ def _add_build_map(sub) -> None:
     p.add_argument("--depth-weight", type=float, default=None, help="L1 depth supervision weight (RGB-D scenes)")
     p.add_argument("--sparse-depth-weight", type=float, default=None,
                    help="relative-depth supervision weight at the scene's 3D points (SfM points)")
+    p.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=None,
+                   help="learn a colour gain and bias per mapping image (auto-exposure cameras)")
     p.add_argument("--init-points", type=Path, default=None, help="initial point cloud (.ply/.pcd) in the scene's frame")
     p.add_argument("--query-every", type=_positive_int, default=None,
                    help="photo folders: hold every K-th image out as a query")

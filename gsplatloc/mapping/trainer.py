@@ -94,6 +94,12 @@ class TrainConfig:
     # landmarks for Coarse (mapping/landmarks.py): XFeat keypoints of the mapping images
     # lifted with the map's depth, verified and fused over views
     landmarks: bool = True
+    # per-view colour gain and bias (log-gain and bias per channel: 6 numbers per mapping
+    # image) learned with the map and held at zero mean over the views, so that exposure
+    # and white balance that differ between the mapping images (auto-exposure cameras) are
+    # explained by them instead of being baked into the Gaussians' colours
+    exposure: bool = False
+    lr_exposure: float = 2e-2
 
     def __post_init__(self) -> None:
         check_config(self, integers=("iterations", "max_side", "feature_max_side", "sh_degree", "sh_increase_every",
@@ -101,7 +107,7 @@ class TrainConfig:
                                      "sparse_depth_cell"),
                      positive=("iterations", "max_side", "feature_max_side", "sh_increase_every", "max_init_points",
                                "max_gaussians", "lr_means", "lr_quats", "lr_scales", "lr_opacity", "lr_sh",
-                               "lr_features", "feature_fraction"),
+                               "lr_features", "feature_fraction", "lr_exposure"),
                      nonnegative=("feature_weight", "depth_weight", "lr_means_final", "checkpoint_every",
                                   "sparse_depth_weight"),
                      unit=("lambda_dssim", "feature_fraction", "init_opacity"))
@@ -277,6 +283,11 @@ class Trainer:
         self.order: list[int] = []
         self.meta = dict(gmap.meta)
         self.log: list[dict] = []
+        # per view [2,3]: log-gain and bias per channel (cfg.exposure); separate parameters so
+        # that Adam moves only the view of the step
+        self.exposure = [torch.nn.Parameter(torch.zeros(2, 3, device=self.device)) for _ in views] \
+            if cfg.exposure else []
+        self.exposure_optimizer = torch.optim.Adam(self.exposure, lr=cfg.lr_exposure) if self.exposure else None
 
     # ------------------------------------------------------------------ schedule
     def _lr_means(self, step: int) -> float:
@@ -287,10 +298,25 @@ class Trainer:
     def _active_sh(self, step: int) -> int:
         return min(self.cfg.sh_degree, step // max(self.cfg.sh_increase_every, 1))
 
-    def _next_view(self) -> TrainView:
+    def _next_view(self) -> int:
+        """Index of the next view: every view once per epoch, in a seeded random order."""
         if not self.order:
             self.order = torch.randperm(len(self.views), generator=self.generator).tolist()
-        return self.views[self.order.pop()]
+        return self.order.pop()
+
+    def apply_exposure(self, rgb: torch.Tensor, index: int) -> torch.Tensor:
+        """``rgb`` [H,W,3] rendered for view ``index`` with that view's learned gain and
+        bias (unchanged when the exposure model is off)."""
+        if not self.exposure:
+            return rgb
+        e = self.exposure[index]
+        return rgb * e[0].exp() + e[1]
+
+    def exposure_table(self) -> np.ndarray:
+        """[V,2,3] the learned per-view log-gains and biases (zeros when off)."""
+        if not self.exposure:
+            return np.zeros((len(self.views), 2, 3))
+        return torch.stack([e.detach() for e in self.exposure]).cpu().double().numpy()
 
     # ------------------------------------------------------------------ one step
     def render(self, view: TrainView, feature_pixels=None, features: bool = True, sh_degree: Optional[int] = None):
@@ -307,7 +333,8 @@ class Trainer:
 
     def train_step(self) -> dict:
         cfg = self.cfg
-        view = self._next_view()
+        index = self._next_view()
+        view = self.views[index]
         H, W = view.image_u8.shape[:2]
         for g in self.optimizer.param_groups:
             if g["name"] == "means":
@@ -318,7 +345,7 @@ class Trainer:
             pix = torch.randint(0, H * W, (n,), generator=self.generator).to(self.device)
         out = self.render(view, feature_pixels=pix, features=cfg.feature_weight > 0)
         self.strategy.step_pre_backward(out)
-        rgb = out.rgb
+        rgb = self.apply_exposure(out.rgb, index)
         gt = view.image
         l1 = (rgb - gt).abs().mean()
         ssim = fused_ssim(rgb, gt)
@@ -344,9 +371,17 @@ class Trainer:
             if valid.any():
                 loss = loss + cfg.depth_weight * (out.depth[valid] - view.depth[valid]).abs().mean()
         self.optimizer.zero_grad(set_to_none=True)
+        if self.exposure_optimizer is not None:
+            self.exposure_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         msg = self.strategy.step_post_backward(self.params, self.optimizer, out, self.step, W, H)
         self.optimizer.step()
+        if self.exposure_optimizer is not None:
+            self.exposure_optimizer.step()
+            with torch.no_grad():  # zero mean over the views: the map keeps the mean exposure
+                mean = torch.stack(self.exposure).mean(0)
+                for e in self.exposure:
+                    e -= mean
         self.step += 1
         return {"loss": loss.item(), "l1": l1.item(), "feat": floss.item(), "n": self.num_gaussians, "msg": msg}
 
@@ -368,6 +403,8 @@ class Trainer:
             "order": list(self.order),
             "config": _config_key(self.cfg),
             "log": self.log,
+            "exposure": [e.detach().cpu() for e in self.exposure],
+            "exposure_optimizer": self.exposure_optimizer.state_dict() if self.exposure_optimizer else None,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -381,6 +418,10 @@ class Trainer:
         self.generator.set_state(state["generator"])
         self.order = list(state["order"])
         self.log = list(state.get("log", []))
+        if self.exposure:
+            self.exposure = [torch.nn.Parameter(e.to(self.device)) for e in state["exposure"]]
+            self.exposure_optimizer = torch.optim.Adam(self.exposure, lr=self.cfg.lr_exposure)
+            self.exposure_optimizer.load_state_dict(state["exposure_optimizer"])
 
     def save_checkpoint(self, path: Path) -> None:
         with atomic_path(path) as tmp:
@@ -408,21 +449,29 @@ def _config_key(cfg: TrainConfig) -> dict:
 
 @torch.no_grad()
 def evaluate_views(trainer: Trainer, views: list[TrainView], grid_step: int = 4) -> dict:
-    """Mean PSNR (rgb) and mean cosine similarity of rendered vs. XFeat features on ``views``."""
-    psnrs, coss = [], []
+    """Mean PSNR (rgb), mean PSNR after a per-channel gain and bias fit of each render to
+    its image (``psnr_aligned``: the map's photometry with the view's exposure factored
+    out), and mean cosine similarity of rendered vs. XFeat features on ``views``."""
+    psnrs, aligned, coss = [], [], []
     for view in views:
         H, W = view.image_u8.shape[:2]
         ys, xs = torch.meshgrid(torch.arange(grid_step // 2, H, grid_step), torch.arange(grid_step // 2, W, grid_step),
                                 indexing="ij")
         pix = (ys * W + xs).reshape(-1).to(trainer.device)
         out = trainer.render(view, feature_pixels=pix, sh_degree=trainer._active_sh(trainer.step))
-        mse = ((out.rgb.clamp(0, 1) - view.image) ** 2).mean().clamp_min(1e-10)
+        a, b = out.rgb.clamp(0, 1).reshape(-1, 3).double(), view.image.reshape(-1, 3).double()
+        mse = ((a - b) ** 2).mean().clamp_min(1e-10)
         psnrs.append(float(-10 * torch.log10(mse)))
+        am, bm = a.mean(0), b.mean(0)
+        gain = ((a - am) * (b - bm)).sum(0) / ((a - am) ** 2).sum(0).clamp_min(1e-12)
+        mse_a = ((gain * (a - am) + bm - b) ** 2).mean().clamp_min(1e-10)
+        aligned.append(float(-10 * torch.log10(mse_a)))
         target = feature_targets(view, pix, W, H)
         cos = F.cosine_similarity(out.features, target, dim=-1)
         valid = out.alpha.reshape(-1)[pix] > 0.5
         coss.append(float(cos[valid].mean()) if valid.any() else 0.0)
     return {"psnr": float(np.mean(psnrs)) if psnrs else math.nan,
+            "psnr_aligned": float(np.mean(aligned)) if aligned else math.nan,
             "feature_cosine": float(np.mean(coss)) if coss else math.nan}
 
 
@@ -488,6 +537,10 @@ def build_map(scene: Scene, config: Optional[TrainConfig] = None, out: Optional[
             training["query"] = evaluate_views(trainer, qviews)
         training["train"] = evaluate_views(trainer, views[:: max(1, len(views) // 10)])
         training["time_s"]["evaluate"] = round(time.time() - t1, 2)
+    if cfg.exposure:
+        e = trainer.exposure_table()
+        training["exposure"] = {"gain_min": float(np.exp(e[:, 0]).min()), "gain_max": float(np.exp(e[:, 0]).max()),
+                                "bias_abs_max": float(np.abs(e[:, 1]).max())}
     gm = trainer.gaussian_map()
     gm.meta.update({"scene": scene.name, "units": scene.units, "training": training,
                     "feature_resolution": cfg.feature_max_side})
@@ -546,7 +599,8 @@ def _training_meta(cfg: TrainConfig, scene: Scene, extent: float, t_feat: float,
     return {
         "iterations": cfg.iterations, "max_side": cfg.max_side, "feature_max_side": cfg.feature_max_side,
         "feature_loss": cfg.feature_loss, "feature_init": cfg.feature_init, "sh_degree": cfg.sh_degree,
-        "depth_weight": cfg.depth_weight, "sparse_depth_weight": cfg.sparse_depth_weight, "seed": cfg.seed, "device": cfg.device,
+        "depth_weight": cfg.depth_weight, "sparse_depth_weight": cfg.sparse_depth_weight, "exposure": cfg.exposure,
+        "seed": cfg.seed, "device": cfg.device,
         "num_mapping_frames": len(scene.mapping), "extent": extent,
         "time_s": {"xfeat": round(t_feat, 2), "train": round(t_train, 2)},
         "densify": cfg.densify.to_dict(),

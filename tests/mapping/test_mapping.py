@@ -190,3 +190,56 @@ def test_sparse_depth_supervision_pulls_rendered_depth_to_the_points(tiny_scene)
                 e.append(((d - v.sparse_depth).abs() / v.sparse_depth).numpy())
         errs[w] = float(np.median(np.concatenate(e)))
     assert errs[1.0] < 0.8 * errs[0.0], errs
+
+
+def _exposed_views(scene, cfg, gains):
+    """Mapping views whose images are darkened / brightened by a known gain per view."""
+    views = prepare_views(scene.mapping, cfg, progress=False)
+    for v, g in zip(views, gains):
+        v.image_u8 = (v.image_u8.float() * g).round().clamp(0, 255).to(torch.uint8)
+    return views
+
+
+def test_exposure_model_recovers_per_view_gains(tiny_scene):
+    """Mapping images with known gains (0.7-1.15): the learned per-view gains follow them
+    (relative to their mean; the map keeps the mean), and the held-out views' aligned PSNR
+    is higher than training without the model on the same images (same seed and steps;
+    measured 25.6 vs 25.0 dB)."""
+    gains = np.array([0.7, 1.15, 0.85, 1.0, 0.75, 1.1])
+    result = {}
+    for exposure in (False, True):
+        cfg = TrainConfig(iterations=300, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
+                          feature_weight=0.0, sparse_depth_weight=0.0, checkpoint_every=0, landmarks=False,
+                          exposure=exposure).resolved()
+        views = _exposed_views(tiny_scene, cfg, gains)
+        tr = Trainer(initial_map(tiny_scene, cfg, views, np.random.default_rng(0)), views, cfg,
+                     scene_extent(tiny_scene.mapping))
+        while tr.step < cfg.iterations:
+            tr.train_step()
+        qviews = prepare_views(tiny_scene.queries, cfg, progress=False)
+        result[exposure] = (evaluate_views(tr, qviews)["psnr_aligned"], tr.exposure_table())
+    table = result[True][1]
+    assert np.abs(result[False][1]).max() == 0.0  # off: no model
+    assert np.allclose(table.mean(0), 0.0, atol=1e-6)  # held at zero mean over the views
+    learned = table[:, 0].mean(1)  # mean log-gain over the channels
+    truth = np.log(gains) - np.log(gains).mean()
+    assert np.corrcoef(learned, truth)[0, 1] > 0.95, (learned, truth)
+    assert np.abs(learned - truth).max() < 0.1, (learned, truth)
+    assert result[True][0] > result[False][0] + 0.3, (result[True][0], result[False][0])
+
+
+def test_interrupted_training_with_exposure_resumes_to_the_same_map(tiny_scene, tmp_path, monkeypatch):
+    """The per-view gains and their optimiser state travel in the checkpoint."""
+    cfg = TrainConfig(iterations=12, max_side=128, feature_max_side=128, device="cpu", checkpoint_every=5,
+                      evaluate=False, landmarks=False, exposure=True)
+    ref = build_map(tiny_scene, cfg, out=tmp_path / "ref", progress=False)
+    real_step = _interrupt_at(monkeypatch, 7)
+    with pytest.raises(KeyboardInterrupt):
+        build_map(tiny_scene, cfg, out=tmp_path / "run", progress=False)
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert len(state["exposure"]) == len(tiny_scene.mapping) and state["exposure_optimizer"] is not None
+    assert any(float(e.abs().max()) > 0 for e in state["exposure"])
+    monkeypatch.setattr(Trainer, "train_step", real_step)
+    resumed = build_map(tiny_scene, cfg, out=tmp_path / "run", progress=False)
+    for k, v in ref.tensors().items():
+        assert torch.allclose(v, resumed.tensors()[k], atol=1e-5), k
