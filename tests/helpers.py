@@ -6,7 +6,8 @@ from __future__ import annotations
 # the session fixtures of conftest.py: a small but realistic setting, 256x192 images,
 # XFeat targets at the same resolution
 ROOM = dict(width=256, height=192, num_mapping=24, num_query=6)
-TRAIN = dict(iterations=400, max_side=256, feature_max_side=256, device="cpu", checkpoint_every=0)
+# (the room is rendered with one fixed exposure: no per-view exposure model, as in the demo)
+TRAIN = dict(iterations=400, max_side=256, feature_max_side=256, device="cpu", checkpoint_every=0, exposure=False)
 
 
 def one_line_error(excinfo, *must_contain: str) -> str:

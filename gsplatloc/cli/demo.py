@@ -44,8 +44,14 @@ def run_demo(out: Path, scene_path: Optional[Path] = None, iterations: Optional[
     scene = _demo_scene(out, scene_path, seed, scene_options)
     t0 = _stage(f"scene: {'generated ' if scene_path is None else ''}{scene.summary()}", t_start)
     cfg = _demo_config(device, iterations, max_side, seed)
+    if scene_path is None:
+        # the generated room is rendered with one fixed exposure (colour is a function of the
+        # surface point only): the per-view exposure model has nothing to explain there and
+        # fits noise instead (Fine 0.54 -> 0.70 cm with it, README "What changed")
+        cfg = dataclasses.replace(cfg, exposure=False)
     print(f"         mapping settings: {cfg.iterations} iterations, renders {cfg.max_side}px, XFeat targets "
-          f"{cfg.feature_max_side}px, at most {cfg.max_gaussians} Gaussians, device {cfg.device}"
+          f"{cfg.feature_max_side}px, at most {cfg.max_gaussians} Gaussians, "
+          f"exposure model {'on' if cfg.exposure else 'off'}, device {cfg.device}"
           + (" (the demo's CPU settings, for 5 minutes on 2 cores; README lists better settings and their "
              "figures)" if cfg.device == "cpu" else ""))
     map_dir = out / "map"

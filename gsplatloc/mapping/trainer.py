@@ -98,7 +98,7 @@ class TrainConfig:
     # image) learned with the map and held at zero mean over the views, so that exposure
     # and white balance that differ between the mapping images (auto-exposure cameras) are
     # explained by them instead of being baked into the Gaussians' colours
-    exposure: bool = False
+    exposure: bool = True
     lr_exposure: float = 2e-2
 
     def __post_init__(self) -> None:
