@@ -72,6 +72,7 @@ def main(argv=None) -> int:
         "num_gaussians": len(gm),
         "map_mb": round(os.path.getsize(work / "map" / "map.ply") / 2 ** 20, 1),
         "query_psnr": round(tr.get("query", {}).get("psnr", float("nan")), 2),
+        "query_psnr_aligned": round(tr.get("query", {}).get("psnr_aligned", float("nan")), 2),
         "query_feature_cosine": round(tr.get("query", {}).get("feature_cosine", float("nan")), 3),
         "train_psnr": round(tr.get("train", {}).get("psnr", float("nan")), 2),
         "variants": {},

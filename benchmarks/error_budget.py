@@ -151,6 +151,7 @@ def main(argv=None) -> int:
     line = {"scene": scene.name, "map": str(map_dir), "num_gaussians": len(gm),
             "num_landmarks": len(gm.landmarks) if gm.landmarks is not None else 0, "build_s": build_s,
             "query_psnr": gm.meta.get("training", {}).get("query", {}).get("psnr"),
+            "query_psnr_aligned": gm.meta.get("training", {}).get("query", {}).get("psnr_aligned"),
             "perturbation": {"cm": args.perturb_cm, "deg": args.perturb_deg}, "num_queries": len(rows)}
     for k in locs:
         c = [r[f"coarse_{k}"] for r in rows]

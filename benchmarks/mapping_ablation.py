@@ -46,7 +46,8 @@ def main() -> None:
         q = gm.meta["training"]["query"]
         print(json.dumps({
             "feature_init": init, "feature_loss": loss, "iterations": n, "build_s": round(build_s, 1),
-            "query_psnr": round(q["psnr"], 2), "query_feature_cosine": round(q["feature_cosine"], 4),
+            "query_psnr": round(q["psnr"], 2), "query_psnr_aligned": round(q.get("psnr_aligned", float("nan")), 2),
+            "query_feature_cosine": round(q["feature_cosine"], 4),
             "coarse_cm": round(coarse["median_translation_cm"], 2), "coarse_deg": round(coarse["median_rotation_deg"], 3),
             "localized": coarse["num_localized"], "recall_5cm_5deg": round(coarse["recall"]["5cm_5deg"], 3),
         }), flush=True)
