@@ -25,6 +25,8 @@ def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
         overrides["depth_weight"] = args.depth_weight
     if getattr(args, "sparse_depth_weight", None) is not None:
         overrides["sparse_depth_weight"] = args.sparse_depth_weight
+    if getattr(args, "opacity_reg", None) is not None:
+        overrides["opacity_reg"] = args.opacity_reg
     if getattr(args, "exposure", None) is not None:
         overrides["exposure"] = args.exposure
     overrides["seed"] = getattr(args, "seed", 0)

@@ -68,6 +68,8 @@ def _add_build_map(sub) -> None:
     p.add_argument("--depth-weight", type=float, default=None, help="L1 depth supervision weight (RGB-D scenes)")
     p.add_argument("--sparse-depth-weight", type=float, default=None,
                    help="relative-depth supervision weight at the scene's 3D points (SfM points)")
+    p.add_argument("--opacity-reg", type=float, default=None,
+                   help="weight of an L1 loss on the Gaussians' opacities (fewer half-transparent layers)")
     p.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=None,
                    help="learn a colour gain and bias per mapping image (auto-exposure cameras)")
     p.add_argument("--init-points", type=Path, default=None, help="initial point cloud (.ply/.pcd) in the scene's frame")

@@ -76,6 +76,13 @@ class TrainConfig:
     # strecha_entry-P10 0.9% -> 0.27% (Fine 0.93 -> 2.09 cm, 3 queries); PSNR unchanged
     sparse_depth_weight: float = 0.2
     sparse_depth_cell: int = 4
+    # L1 on the Gaussians' opacities (mean over the map), as 3DGS-MCMC: fewer half-transparent
+    # layers per pixel (0 = off). Measured at 0.01 with the CPU defaults (README "What
+    # changed"): tum_fr3_cabinet builds in 561 s instead of 730 (69k Gaussians) and Fine 1.05
+    # -> 0.87 cm, strecha / ngp_fox Fine 1.45 -> 1.60 / 0.196 -> 0.168 cm; but the generated
+    # room's surfaces lose their opacity (landmarks 6394 -> 2212, Coarse 2.8 -> 13.6 cm, 2
+    # queries lost; 0.002: Fine 0.54 -> 0.84 cm), so it stays off by default
+    opacity_reg: float = 0.0
     init_opacity: float = 0.1
     max_init_points: int = 100_000
     max_gaussians: int = 80_000  # CPU budget; the CUDA defaults allow 1M
@@ -109,7 +116,7 @@ class TrainConfig:
                                "max_gaussians", "lr_means", "lr_quats", "lr_scales", "lr_opacity", "lr_sh",
                                "lr_features", "feature_fraction", "lr_exposure"),
                      nonnegative=("feature_weight", "depth_weight", "lr_means_final", "checkpoint_every",
-                                  "sparse_depth_weight"),
+                                  "sparse_depth_weight", "opacity_reg"),
                      unit=("lambda_dssim", "feature_fraction", "init_opacity"))
         if not 0 <= self.sh_degree <= 3:
             raise ConfigError(f"TrainConfig.sh_degree = {self.sh_degree}: must be 0..3")
@@ -366,6 +373,8 @@ class Trainer:
             if a.any():
                 rel = (d[a] - view.sparse_depth[a]).abs() / view.sparse_depth[a]
                 loss = loss + cfg.sparse_depth_weight * rel.mean()
+        if cfg.opacity_reg > 0:
+            loss = loss + cfg.opacity_reg * torch.sigmoid(self.params["opacity_logits"]).mean()
         if cfg.depth_weight > 0 and view.depth is not None:
             valid = (view.depth > 0) & (out.alpha.detach() > 0.5)
             if valid.any():
@@ -600,6 +609,7 @@ def _training_meta(cfg: TrainConfig, scene: Scene, extent: float, t_feat: float,
         "iterations": cfg.iterations, "max_side": cfg.max_side, "feature_max_side": cfg.feature_max_side,
         "feature_loss": cfg.feature_loss, "feature_init": cfg.feature_init, "sh_degree": cfg.sh_degree,
         "depth_weight": cfg.depth_weight, "sparse_depth_weight": cfg.sparse_depth_weight, "exposure": cfg.exposure,
+        "opacity_reg": cfg.opacity_reg,
         "seed": cfg.seed, "device": cfg.device,
         "num_mapping_frames": len(scene.mapping), "extent": extent,
         "time_s": {"xfeat": round(t_feat, 2), "train": round(t_train, 2)},

@@ -222,3 +222,18 @@ def test_ctrl_c_in_localize_exits_130_without_a_poses_file(room_map, room_scene,
     assert main(["localize", str(map_dir), str(room_scene.root), "--out", str(out), "--device", "cpu"]) == 130
     assert capsys.readouterr().err.strip().endswith("interrupted")
     assert not out.exists() and not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
+
+
+def test_build_map_training_flags_reach_the_config():
+    """--exposure / --no-exposure and --opacity-reg set the TrainConfig fields; without
+    them the defaults stand."""
+    from gsplatloc.cli import build_parser
+    from gsplatloc.cli.commands import _train_config
+    from gsplatloc.mapping import TrainConfig
+
+    parse = lambda *a: build_parser().parse_args(["build-map", "SCENE", "--out", "MAP", "--device", "cpu", *a])  # noqa: E731
+    default = _train_config(parse())
+    assert default.exposure == TrainConfig().exposure and default.opacity_reg == TrainConfig().opacity_reg
+    assert _train_config(parse("--no-exposure")).exposure is False
+    assert _train_config(parse("--exposure")).exposure is True
+    assert _train_config(parse("--opacity-reg", "0.02")).opacity_reg == 0.02

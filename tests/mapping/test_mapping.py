@@ -243,3 +243,23 @@ def test_interrupted_training_with_exposure_resumes_to_the_same_map(tiny_scene, 
     resumed = build_map(tiny_scene, cfg, out=tmp_path / "run", progress=False)
     for k, v in ref.tensors().items():
         assert torch.allclose(v, resumed.tensors()[k], atol=1e-5), k
+
+
+def test_opacity_regulariser_thins_the_layers(tiny_scene):
+    """With the L1 opacity term, the same steps leave fewer half-transparent Gaussians
+    (lower mean opacity) and a held-out PSNR close to training without it."""
+    result = {}
+    for w in (0.0, 0.05):
+        cfg = TrainConfig(iterations=150, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
+                          feature_weight=0.0, checkpoint_every=0, landmarks=False, opacity_reg=w).resolved()
+        views = prepare_views(tiny_scene.mapping, cfg, progress=False)
+        tr = Trainer(initial_map(tiny_scene, cfg, views, np.random.default_rng(0)), views, cfg,
+                     scene_extent(tiny_scene.mapping))
+        while tr.step < cfg.iterations:
+            tr.train_step()
+        opac = torch.sigmoid(tr.params["opacity_logits"].detach())
+        psnr = evaluate_views(tr, prepare_views(tiny_scene.queries, cfg, progress=False))["psnr"]
+        result[w] = (float(opac.mean()), psnr)
+    # measured: mean opacity 0.291 -> 0.208, PSNR 24.63 -> 24.57 dB
+    assert result[0.05][0] < 0.8 * result[0.0][0], result
+    assert result[0.05][1] > result[0.0][1] - 1.0, result
