@@ -26,6 +26,7 @@ from ..features import get_extractor, image_to_tensor
 from ..features.xfeat import Keypoints
 from ..geometry import camera_center, resize_intrinsics, rot90_camera, rotation_angle_deg, rotmat_to_quat
 from ..mapping.gaussians import GaussianMap
+from ..mapping.losses import aligned_mse
 from ..util import resolve_device
 from ..util.config import ConfigError, check_config
 from ..util.constants import REFERENCE_SIDE_PX
@@ -627,11 +628,7 @@ class Localizer:
         ok = out.alpha >= self.config.warp.min_alpha
         if int(ok.sum()) < MIN_VALID_PIXELS:
             return float("-inf")
-        a = out.rgb.clamp(0, 1)[ok].double()
-        b = query.to(a.device)[ok].double()
-        am, bm = a.mean(0), b.mean(0)
-        gain = ((a - am) * (b - bm)).sum(0) / ((a - am) ** 2).sum(0).clamp_min(1e-12)
-        mse = float(((gain * (a - am) + bm - b) ** 2).mean())
+        mse = aligned_mse(out.rgb.clamp(0, 1)[ok], query.to(out.rgb.device)[ok])
         return -10.0 * float(np.log10(max(mse, 1e-12)))
 
     # ------------------------------------------------------------------ entry points

@@ -1,4 +1,5 @@
-"""Training losses: a fused SSIM (the 3DGS D-SSIM term).
+"""Training losses: a fused SSIM (the 3DGS D-SSIM term), and the exposure-aligned error
+of a render (:func:`aligned_mse`).
 
 ``ssim`` computes the same value as ``kornia.metrics.ssim(x, y, 11).mean()`` (11-tap
 Gaussian window, sigma 1.5, reflect padding, C1 = 0.01^2, C2 = 0.03^2, eps 1e-12) for
@@ -15,7 +16,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["ssim", "gaussian_window"]
+__all__ = ["ssim", "gaussian_window", "aligned_mse"]
+
+
+def aligned_mse(render: Tensor, image: Tensor) -> float:
+    """Mean squared error of ``render`` [P,C] against ``image`` [P,C] after the least-squares
+    gain and bias per channel (image ~ gain * render + bias): how well a render explains an
+    image with that image's exposure and white balance factored out."""
+    a, b = render.double(), image.double()
+    am, bm = a.mean(0), b.mean(0)
+    gain = ((a - am) * (b - bm)).sum(0) / ((a - am) ** 2).sum(0).clamp_min(1e-12)
+    return float(((gain * (a - am) + bm - b) ** 2).mean())
 
 _C1 = 0.01 ** 2
 _C2 = 0.03 ** 2

@@ -1,7 +1,10 @@
 """Feature-3DGS training: Gaussians with colour and XFeat descriptors from posed images.
 
-Loss (docs/architecture.md): (1-l) L1(rgb) + l (1 - SSIM(rgb)) + w_f L1(F, F_xfeat), l = 0.2,
-w_f = 1, optionally + w_d L1(depth) where a sensor depth is valid.
+Loss (docs/architecture.md): (1-l) L1(rgb') + l (1 - SSIM(rgb')) + w_f L1(F, F_xfeat), l = 0.2,
+w_f = 1, + w_s (relative error of the depth at the scene's 3D points), optionally + w_d
+L1(depth) where a sensor depth is valid and + w_o mean(opacity); rgb' is the render through
+the view's learned gain and bias (the exposure model, ``TrainConfig.exposure``), or the
+render itself.
 
 Feature targets. XFeat dense maps (64 x H/8 x W/8) are computed once per mapping image at
 ``feature_max_side`` (the resolution queries are matched at) and cached in half precision
@@ -39,7 +42,7 @@ from ..errors import GsplatlocError, MapError
 from ..features import DESCRIPTOR_DIM, get_extractor, image_to_tensor, sample_dense
 from ..data.scene import Frame, Scene
 from .gaussians import GaussianMap
-from .losses import ssim as fused_ssim
+from .losses import aligned_mse, ssim as fused_ssim
 from .strategy import DensifyConfig, DensifyStrategy
 from ..util import atomic_path, resolve_device
 from ..util.config import ConfigError, check_config
@@ -471,10 +474,7 @@ def evaluate_views(trainer: Trainer, views: list[TrainView], grid_step: int = 4)
         a, b = out.rgb.clamp(0, 1).reshape(-1, 3).double(), view.image.reshape(-1, 3).double()
         mse = ((a - b) ** 2).mean().clamp_min(1e-10)
         psnrs.append(float(-10 * torch.log10(mse)))
-        am, bm = a.mean(0), b.mean(0)
-        gain = ((a - am) * (b - bm)).sum(0) / ((a - am) ** 2).sum(0).clamp_min(1e-12)
-        mse_a = ((gain * (a - am) + bm - b) ** 2).mean().clamp_min(1e-10)
-        aligned.append(float(-10 * torch.log10(mse_a)))
+        aligned.append(-10 * math.log10(max(aligned_mse(a, b), 1e-10)))
         target = feature_targets(view, pix, W, H)
         cos = F.cosine_similarity(out.features, target, dim=-1)
         valid = out.alpha.reshape(-1)[pix] > 0.5

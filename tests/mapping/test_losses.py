@@ -105,3 +105,16 @@ def test_ssim_backends_auto_and_checks():
         ssim(torch.zeros(5, 30, 3), torch.zeros(5, 30, 3))
     with pytest.raises(ValueError, match="backend"):
         ssim(x, y, backend="numba")
+
+
+def test_aligned_mse_factors_out_gain_and_bias_per_channel():
+    from gsplatloc.mapping.losses import aligned_mse
+
+    g = torch.Generator().manual_seed(0)
+    render = torch.rand(5000, 3, generator=g)
+    noise = 0.01 * torch.randn(5000, 3, generator=g)
+    image = render * torch.tensor([1.3, 0.8, 1.1]) + torch.tensor([0.1, -0.05, 0.0]) + noise
+    assert aligned_mse(render, image) == pytest.approx(float((noise - noise.mean(0)).pow(2).mean()), rel=0.02)
+    assert float((render - image).pow(2).mean()) > 50 * aligned_mse(render, image)
+    # no better than the plain error when the images already agree
+    assert aligned_mse(render, render + noise) <= float(noise.pow(2).mean()) + 1e-12
