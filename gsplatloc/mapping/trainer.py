@@ -81,8 +81,8 @@ class TrainConfig:
     sparse_depth_cell: int = 4
     # L1 on the Gaussians' opacities (mean over the map), as 3DGS-MCMC: fewer half-transparent
     # layers per pixel (0 = off). Measured at 0.01 with the CPU defaults (README "What
-    # changed"): tum_fr3_cabinet builds in 561 s instead of 730 (69k Gaussians) and Fine 1.05
-    # -> 0.87 cm, strecha / ngp_fox Fine 1.45 -> 1.60 / 0.196 -> 0.168 cm; but the generated
+    # changed"): tum_fr3_cabinet builds in 561 s instead of 730 (65-69k Gaussians) and Fine 1.05
+    # -> 0.87 cm (seed 1: 0.97 -> 1.05), strecha / ngp_fox Fine 1.45 -> 1.60 / 0.196 -> 0.168 cm; but the generated
     # room's surfaces lose their opacity (landmarks 6394 -> 2212, Coarse 2.8 -> 13.6 cm, 2
     # queries lost; 0.002: Fine 0.54 -> 0.84 cm), so it stays off by default
     opacity_reg: float = 0.0
