@@ -67,12 +67,7 @@ def guided_matches(kp_uv: np.ndarray, kp_desc: torch.Tensor, pt_uv: np.ndarray, 
     if _use_cpp(backend, kp_desc, pt_desc):
         from ..render.cpp_backend import guided_best
 
-        j1, s1, s2 = guided_best(kp_uv, kp_desc, pt_uv, pt_desc, radius, max_candidates)
-        keep = (j1 >= 0) & (s1 >= min_similarity)
-        if ratio is not None:
-            keep &= (s2 <= -2.0) | ((1.0 - s1) < ratio * (1.0 - s2))
-        q = np.nonzero(keep)[0]
-        return _one_to_one(q, j1[q], s1[q])
+        return _select(*guided_best(kp_uv, kp_desc, pt_uv, pt_desc, radius, max_candidates), min_similarity, ratio)
     from scipy.spatial import cKDTree
 
     k = int(min(max_candidates, len(pt_uv)))
@@ -86,20 +81,28 @@ def guided_matches(kp_uv: np.ndarray, kp_desc: torch.Tensor, pt_uv: np.ndarray, 
     order = np.argsort(-sim, axis=1)
     rows = np.arange(len(kp_uv))
     s1 = sim[rows, order[:, 0]]
-    j1 = nn_safe[rows, order[:, 0]]
-    keep = s1 >= min_similarity
-    if ratio is not None and k >= 2:
-        s2 = sim[rows, order[:, 1]]
+    j1 = np.where(valid[rows, order[:, 0]], nn_safe[rows, order[:, 0]], -1)
+    s2 = sim[rows, order[:, 1]] if k >= 2 else np.full(len(kp_uv), -2.0)
+    return _select(j1, s1, s2, min_similarity, ratio)
+
+
+def _select(j1: np.ndarray, s1: np.ndarray, s2: np.ndarray, min_similarity: float,
+            ratio: Optional[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per keypoint its best point j1 [K] (-1 = none), similarity s1 [K] and second-best
+    similarity s2 [K] (-2 = none) -> the matches kept by the similarity floor, the ratio
+    test and the one-to-one rule: (keypoints [Q], points [Q], similarities [Q])."""
+    keep = (j1 >= 0) & (s1 >= min_similarity)
+    if ratio is not None:
         keep &= (s2 <= -2.0) | ((1.0 - s1) < ratio * (1.0 - s2))
     q = np.nonzero(keep)[0]
     return _one_to_one(q, j1[q], s1[q])
 
 
 def _use_cpp(backend: str, kp_desc: torch.Tensor, pt_desc: torch.Tensor) -> bool:
-    from ..render.cpp_backend import use_compiled
+    from ..render.cpp_backend import float32_cpu, use_compiled
 
-    fits = kp_desc.device.type == pt_desc.device.type == "cpu" and kp_desc.dtype == pt_desc.dtype == torch.float32
-    return use_compiled(backend, fits, "guided matching backend='cpp' needs float32 CPU descriptors", "python")
+    return use_compiled(backend, float32_cpu(kp_desc, pt_desc),
+                        "guided matching backend='cpp' needs float32 CPU descriptors", "python")
 
 
 def _one_to_one(q: np.ndarray, j: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

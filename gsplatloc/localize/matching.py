@@ -37,10 +37,10 @@ Backend = Literal["auto", "cpp", "torch"]
 def _use_cpp(backend: Backend, desc: torch.Tensor, targets: torch.Tensor) -> bool:
     """Whether the compiled search serves (``auto``: CPU float32 inputs and the extension
     loads; ``cpp``: required, with a clear error)."""
-    from ..render.cpp_backend import use_compiled
+    from ..render.cpp_backend import float32_cpu, use_compiled
 
-    fits = desc.device.type == targets.device.type == "cpu" and desc.dtype == targets.dtype == torch.float32
-    return use_compiled(backend, fits, "matching backend='cpp' needs float32 CPU descriptors and targets")
+    return use_compiled(backend, float32_cpu(desc, targets),
+                        "matching backend='cpp' needs float32 CPU descriptors and targets")
 
 
 def nearest_neighbours(desc: torch.Tensor, targets: torch.Tensor, chunk: int = 8192,

@@ -55,8 +55,8 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-__all__ = ["CACHE_ENV", "FUSED_PROJECTION", "cpp_status", "composite_cpp", "guided_best", "load_extension",
-           "nearest_top2", "project_cpp", "ssim_cpp", "use_compiled", "warp_terms"]
+__all__ = ["CACHE_ENV", "FUSED_PROJECTION", "cpp_status", "composite_cpp", "float32_cpu", "guided_best",
+           "load_extension", "nearest_top2", "project_cpp", "ssim_cpp", "use_compiled", "warp_terms"]
 
 #: environment variable: cache root (default ~/.cache/gsplatloc)
 CACHE_ENV = "GSPLATLOC_CACHE_DIR"
@@ -187,6 +187,11 @@ def cpp_status() -> tuple[bool, str]:
                 warnings.warn(f"gsplatloc: {_state['why']}; using the PyTorch backend",
                               RuntimeWarning, stacklevel=3)
         return _state["ext"] is not None, _state["why"]
+
+
+def float32_cpu(*tensors: Tensor) -> bool:
+    """Whether every tensor is float32 on the CPU (what the matching kernels take)."""
+    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
 
 
 def use_compiled(backend: str, fits: bool, why_not: str, reference: str = "torch") -> bool:
