@@ -27,6 +27,8 @@ def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
         overrides["sparse_depth_weight"] = args.sparse_depth_weight
     if getattr(args, "opacity_reg", None) is not None:
         overrides["opacity_reg"] = args.opacity_reg
+    if getattr(args, "opaque_weight", None) is not None:
+        overrides["opaque_weight"] = args.opaque_weight
     if getattr(args, "exposure", None) is not None:
         overrides["exposure"] = args.exposure
     overrides["seed"] = getattr(args, "seed", 0)

@@ -70,6 +70,8 @@ def _add_build_map(sub) -> None:
                    help="relative-depth supervision weight at the scene's 3D points (SfM points)")
     p.add_argument("--opacity-reg", type=float, default=None,
                    help="weight of an L1 loss on the Gaussians' opacities (fewer half-transparent layers)")
+    p.add_argument("--opaque-weight", type=float, default=None,
+                   help="weight of an L1 loss on (1 - rendered alpha): opaque surfaces (0 = off)")
     p.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=None,
                    help="learn a colour gain and bias per mapping image (auto-exposure cameras)")
     p.add_argument("--init-points", type=Path, default=None, help="initial point cloud (.ply/.pcd) in the scene's frame")

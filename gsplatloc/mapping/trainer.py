@@ -86,6 +86,15 @@ class TrainConfig:
     # room's surfaces lose their opacity (landmarks 6394 -> 2212, Coarse 2.8 -> 13.6 cm, 2
     # queries lost; 0.002: Fine 0.54 -> 0.84 cm), so it stays off by default
     opacity_reg: float = 0.0
+    # L1 of (1 - rendered alpha) over the training frame: every mapping pixel sees some
+    # surface, so the map is pulled to opaque surfaces instead of stacks of half-transparent
+    # layers (where colour x opacity is all RGB sees, a black background makes the two
+    # equivalent). Measured with the CPU defaults, 0 -> 0.1 (README "What changed"): the
+    # generated room's held-out pixels behind alpha >= 0.95 21% -> 96%, `gsplatloc demo`
+    # Coarse 2.83 -> 0.84, Base 0.56 -> 0.45, Fine 0.54 -> 0.49 cm; on the dev scenes
+    # (already ~95% opaque) Coarse per query x0.85, Fine x1.03, Base x1.12 (TUM's Base
+    # x1.25 on two seeds); 0.01: room Fine 0.46, Coarse 1.61 cm, dev scenes Fine x1.08
+    opaque_weight: float = 0.1
     init_opacity: float = 0.1
     max_init_points: int = 100_000
     max_gaussians: int = 80_000  # CPU budget; the CUDA defaults allow 1M
@@ -119,7 +128,7 @@ class TrainConfig:
                                "max_gaussians", "lr_means", "lr_quats", "lr_scales", "lr_opacity", "lr_sh",
                                "lr_features", "feature_fraction", "lr_exposure"),
                      nonnegative=("feature_weight", "depth_weight", "lr_means_final", "checkpoint_every",
-                                  "sparse_depth_weight", "opacity_reg"),
+                                  "sparse_depth_weight", "opacity_reg", "opaque_weight"),
                      unit=("lambda_dssim", "feature_fraction", "init_opacity"))
         if not 0 <= self.sh_degree <= 3:
             raise ConfigError(f"TrainConfig.sh_degree = {self.sh_degree}: must be 0..3")
@@ -378,6 +387,8 @@ class Trainer:
                 loss = loss + cfg.sparse_depth_weight * rel.mean()
         if cfg.opacity_reg > 0:
             loss = loss + cfg.opacity_reg * torch.sigmoid(self.params["opacity_logits"]).mean()
+        if cfg.opaque_weight > 0:
+            loss = loss + cfg.opaque_weight * (1 - out.alpha).mean()
         if cfg.depth_weight > 0 and view.depth is not None:
             valid = (view.depth > 0) & (out.alpha.detach() > 0.5)
             if valid.any():
@@ -609,7 +620,7 @@ def _training_meta(cfg: TrainConfig, scene: Scene, extent: float, t_feat: float,
         "iterations": cfg.iterations, "max_side": cfg.max_side, "feature_max_side": cfg.feature_max_side,
         "feature_loss": cfg.feature_loss, "feature_init": cfg.feature_init, "sh_degree": cfg.sh_degree,
         "depth_weight": cfg.depth_weight, "sparse_depth_weight": cfg.sparse_depth_weight, "exposure": cfg.exposure,
-        "opacity_reg": cfg.opacity_reg,
+        "opacity_reg": cfg.opacity_reg, "opaque_weight": cfg.opaque_weight,
         "seed": cfg.seed, "device": cfg.device,
         "num_mapping_frames": len(scene.mapping), "extent": extent,
         "time_s": {"xfeat": round(t_feat, 2), "train": round(t_train, 2)},

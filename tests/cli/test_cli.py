@@ -225,7 +225,7 @@ def test_ctrl_c_in_localize_exits_130_without_a_poses_file(room_map, room_scene,
 
 
 def test_build_map_training_flags_reach_the_config():
-    """--exposure / --no-exposure and --opacity-reg set the TrainConfig fields; without
+    """--exposure / --no-exposure, --opacity-reg and --opaque-weight set the TrainConfig fields; without
     them the defaults stand."""
     from gsplatloc.cli import build_parser
     from gsplatloc.cli.commands import _train_config
@@ -237,3 +237,6 @@ def test_build_map_training_flags_reach_the_config():
     assert _train_config(parse("--no-exposure")).exposure is False
     assert _train_config(parse("--exposure")).exposure is True
     assert _train_config(parse("--opacity-reg", "0.02")).opacity_reg == 0.02
+    assert default.opaque_weight == TrainConfig().opaque_weight
+    assert _train_config(parse("--opaque-weight", "0")).opaque_weight == 0.0
+    assert _train_config(parse("--opaque-weight", "0.3")).opaque_weight == 0.3

@@ -263,3 +263,24 @@ def test_opacity_regulariser_thins_the_layers(tiny_scene):
     # measured: mean opacity 0.291 -> 0.208, PSNR 24.63 -> 24.57 dB
     assert result[0.05][0] < 0.8 * result[0.0][0], result
     assert result[0.05][1] > result[0.0][1] - 1.0, result
+
+
+def test_opaque_term_makes_the_surfaces_opaque(tiny_scene):
+    """With the L1 term on (1 - alpha), the same steps leave more of the held-out views'
+    pixels behind an opaque surface (rendered alpha >= 0.95, where landmarks are lifted)."""
+    result = {}
+    for w in (0.0, 0.2):
+        cfg = TrainConfig(iterations=150, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
+                          feature_weight=0.0, checkpoint_every=0, landmarks=False, opaque_weight=w).resolved()
+        views = prepare_views(tiny_scene.mapping, cfg, progress=False)
+        tr = Trainer(initial_map(tiny_scene, cfg, views, np.random.default_rng(0)), views, cfg,
+                     scene_extent(tiny_scene.mapping))
+        while tr.step < cfg.iterations:
+            tr.train_step()
+        held_out = prepare_views(tiny_scene.queries, cfg, progress=False)
+        with torch.no_grad():
+            opaque = [float((tr.render(v, features=False).alpha >= 0.95).float().mean()) for v in held_out]
+        result[w] = (float(np.mean(opaque)), evaluate_views(tr, held_out)["psnr"])
+    # measured: opaque share 0.19 -> 0.89, PSNR 24.94 -> 24.55 dB
+    assert result[0.2][0] > result[0.0][0] + 0.3, result
+    assert result[0.2][1] > result[0.0][1] - 1.0, result
