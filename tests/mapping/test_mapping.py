@@ -245,21 +245,27 @@ def test_interrupted_training_with_exposure_resumes_to_the_same_map(tiny_scene, 
         assert torch.allclose(v, resumed.tensors()[k], atol=1e-5), k
 
 
+def _train_tiny(scene, **overrides):
+    """150 RGB-only steps at 128 px on ``scene`` with TrainConfig ``overrides``; returns the
+    trainer and the prepared held-out views. Without an override the opacity terms are off."""
+    base = dict(iterations=150, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
+                feature_weight=0.0, checkpoint_every=0, landmarks=False, opacity_reg=0.0, opaque_weight=0.0)
+    cfg = TrainConfig(**{**base, **overrides}).resolved()
+    views = prepare_views(scene.mapping, cfg, progress=False)
+    tr = Trainer(initial_map(scene, cfg, views, np.random.default_rng(0)), views, cfg, scene_extent(scene.mapping))
+    while tr.step < cfg.iterations:
+        tr.train_step()
+    return tr, prepare_views(scene.queries, cfg, progress=False)
+
+
 def test_opacity_regulariser_thins_the_layers(tiny_scene):
     """With the L1 opacity term, the same steps leave fewer half-transparent Gaussians
     (lower mean opacity) and a held-out PSNR close to training without it."""
     result = {}
     for w in (0.0, 0.05):
-        cfg = TrainConfig(iterations=150, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
-                          feature_weight=0.0, checkpoint_every=0, landmarks=False, opacity_reg=w).resolved()
-        views = prepare_views(tiny_scene.mapping, cfg, progress=False)
-        tr = Trainer(initial_map(tiny_scene, cfg, views, np.random.default_rng(0)), views, cfg,
-                     scene_extent(tiny_scene.mapping))
-        while tr.step < cfg.iterations:
-            tr.train_step()
+        tr, held_out = _train_tiny(tiny_scene, opacity_reg=w)
         opac = torch.sigmoid(tr.params["opacity_logits"].detach())
-        psnr = evaluate_views(tr, prepare_views(tiny_scene.queries, cfg, progress=False))["psnr"]
-        result[w] = (float(opac.mean()), psnr)
+        result[w] = (float(opac.mean()), evaluate_views(tr, held_out)["psnr"])
     # measured: mean opacity 0.291 -> 0.208, PSNR 24.63 -> 24.57 dB
     assert result[0.05][0] < 0.8 * result[0.0][0], result
     assert result[0.05][1] > result[0.0][1] - 1.0, result
@@ -270,14 +276,7 @@ def test_opaque_term_makes_the_surfaces_opaque(tiny_scene):
     pixels behind an opaque surface (rendered alpha >= 0.95, where landmarks are lifted)."""
     result = {}
     for w in (0.0, 0.2):
-        cfg = TrainConfig(iterations=150, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
-                          feature_weight=0.0, checkpoint_every=0, landmarks=False, opaque_weight=w).resolved()
-        views = prepare_views(tiny_scene.mapping, cfg, progress=False)
-        tr = Trainer(initial_map(tiny_scene, cfg, views, np.random.default_rng(0)), views, cfg,
-                     scene_extent(tiny_scene.mapping))
-        while tr.step < cfg.iterations:
-            tr.train_step()
-        held_out = prepare_views(tiny_scene.queries, cfg, progress=False)
+        tr, held_out = _train_tiny(tiny_scene, opaque_weight=w)
         with torch.no_grad():
             opaque = [float((tr.render(v, features=False).alpha >= 0.95).float().mean()) for v in held_out]
         result[w] = (float(np.mean(opaque)), evaluate_views(tr, held_out)["psnr"])
