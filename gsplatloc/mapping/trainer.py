@@ -95,6 +95,10 @@ class TrainConfig:
     # (already ~95% opaque) Coarse per query x0.85, Fine x1.03, Base x1.12 (TUM's Base
     # x1.25 on two seeds); 0.01: room Fine 0.46, Coarse 1.61 cm, dev scenes Fine x1.08
     opaque_weight: float = 0.1
+    # the term acts on pixels whose alpha is below this (1 = every pixel short of opaque).
+    # 0.95 on the room (demo settings): Coarse 0.86, Base 0.46, Fine 0.51 cm (opaque share
+    # 82 %), nearly the L1's gains while it leaves the dev scenes' ~95 % opaque pixels alone
+    opaque_threshold: float = 1.0
     init_opacity: float = 0.1
     max_init_points: int = 100_000
     max_gaussians: int = 80_000  # CPU budget; the CUDA defaults allow 1M
@@ -129,7 +133,7 @@ class TrainConfig:
                                "lr_features", "feature_fraction", "lr_exposure"),
                      nonnegative=("feature_weight", "depth_weight", "lr_means_final", "checkpoint_every",
                                   "sparse_depth_weight", "opacity_reg", "opaque_weight"),
-                     unit=("lambda_dssim", "feature_fraction", "init_opacity"))
+                     unit=("lambda_dssim", "feature_fraction", "init_opacity", "opaque_threshold"))
         if not 0 <= self.sh_degree <= 3:
             raise ConfigError(f"TrainConfig.sh_degree = {self.sh_degree}: must be 0..3")
         check_device_name(self.device)
@@ -388,7 +392,7 @@ class Trainer:
         if cfg.opacity_reg > 0:
             loss = loss + cfg.opacity_reg * torch.sigmoid(self.params["opacity_logits"]).mean()
         if cfg.opaque_weight > 0:
-            loss = loss + cfg.opaque_weight * (1 - out.alpha).mean()
+            loss = loss + cfg.opaque_weight * (cfg.opaque_threshold - out.alpha).clamp_min(0).mean()
         if cfg.depth_weight > 0 and view.depth is not None:
             valid = (view.depth > 0) & (out.alpha.detach() > 0.5)
             if valid.any():
@@ -620,7 +624,7 @@ def _training_meta(cfg: TrainConfig, scene: Scene, extent: float, t_feat: float,
         "iterations": cfg.iterations, "max_side": cfg.max_side, "feature_max_side": cfg.feature_max_side,
         "feature_loss": cfg.feature_loss, "feature_init": cfg.feature_init, "sh_degree": cfg.sh_degree,
         "depth_weight": cfg.depth_weight, "sparse_depth_weight": cfg.sparse_depth_weight, "exposure": cfg.exposure,
-        "opacity_reg": cfg.opacity_reg, "opaque_weight": cfg.opaque_weight,
+        "opacity_reg": cfg.opacity_reg, "opaque_weight": cfg.opaque_weight, "opaque_threshold": cfg.opaque_threshold,
         "seed": cfg.seed, "device": cfg.device,
         "num_mapping_frames": len(scene.mapping), "extent": extent,
         "time_s": {"xfeat": round(t_feat, 2), "train": round(t_train, 2)},

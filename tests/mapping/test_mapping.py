@@ -273,13 +273,19 @@ def test_opacity_regulariser_thins_the_layers(tiny_scene):
 
 def test_opaque_term_makes_the_surfaces_opaque(tiny_scene):
     """With the L1 term on (1 - alpha), the same steps leave more of the held-out views'
-    pixels behind an opaque surface (rendered alpha >= 0.95, where landmarks are lifted)."""
+    pixels behind an opaque surface (rendered alpha >= 0.95, where landmarks are lifted);
+    with a threshold the term stops pulling a pixel once its alpha reaches it."""
     result = {}
-    for w in (0.0, 0.2):
-        tr, held_out = _train_tiny(tiny_scene, opaque_weight=w)
+    for w, thr in ((0.0, 1.0), (0.2, 1.0), (0.2, 0.5)):
+        tr, held_out = _train_tiny(tiny_scene, opaque_weight=w, opaque_threshold=thr)
         with torch.no_grad():
-            opaque = [float((tr.render(v, features=False).alpha >= 0.95).float().mean()) for v in held_out]
-        result[w] = (float(np.mean(opaque)), evaluate_views(tr, held_out)["psnr"])
-    # measured: opaque share 0.19 -> 0.89, PSNR 24.94 -> 24.55 dB
-    assert result[0.2][0] > result[0.0][0] + 0.3, result
-    assert result[0.2][1] > result[0.0][1] - 1.0, result
+            alphas = torch.cat([tr.render(v, features=False).alpha.flatten() for v in held_out])
+        result[(w, thr)] = (float((alphas >= 0.95).float().mean()), float((alphas >= 0.5).float().mean()),
+                            evaluate_views(tr, held_out)["psnr"])
+    # measured: share >= 0.95 / >= 0.5 / PSNR: none 0.19 / 0.979 / 24.94 dB, full 0.89 /
+    # 0.9999 / 24.55, threshold 0.5: 0.22 / 0.991 / 25.04
+    none, full, half = result[(0.0, 1.0)], result[(0.2, 1.0)], result[(0.2, 0.5)]
+    assert full[0] > none[0] + 0.3, result
+    assert full[2] > none[2] - 1.0, result
+    assert half[0] < full[0] - 0.4, result  # nothing pulls pixels past alpha 0.5 to 0.95
+    assert half[1] >= none[1], result
