@@ -21,16 +21,10 @@ def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
         overrides["max_side"] = min(cfg.max_side, args.max_side)
     if getattr(args, "render_side", None):
         overrides["max_side"] = args.render_side
-    if getattr(args, "depth_weight", None) is not None:
-        overrides["depth_weight"] = args.depth_weight
-    if getattr(args, "sparse_depth_weight", None) is not None:
-        overrides["sparse_depth_weight"] = args.sparse_depth_weight
-    if getattr(args, "opacity_reg", None) is not None:
-        overrides["opacity_reg"] = args.opacity_reg
-    if getattr(args, "opaque_weight", None) is not None:
-        overrides["opaque_weight"] = args.opaque_weight
-    if getattr(args, "exposure", None) is not None:
-        overrides["exposure"] = args.exposure
+    # flags named as their TrainConfig field; None = not given (0 and False are values)
+    for name in ("depth_weight", "sparse_depth_weight", "opacity_reg", "opaque_weight", "exposure"):
+        if getattr(args, name, None) is not None:
+            overrides[name] = getattr(args, name)
     overrides["seed"] = getattr(args, "seed", 0)
     import dataclasses
 

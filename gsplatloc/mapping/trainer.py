@@ -2,7 +2,8 @@
 
 Loss (docs/architecture.md): (1-l) L1(rgb') + l (1 - SSIM(rgb')) + w_f L1(F, F_xfeat), l = 0.2,
 w_f = 1, + w_s (relative error of the depth at the scene's 3D points), optionally + w_d
-L1(depth) where a sensor depth is valid and + w_o mean(opacity); rgb' is the render through
+L1(depth) where a sensor depth is valid and + w_o mean(opacity), + w_a mean(max(0, a_t -
+alpha)) (the opacity term: opaque surfaces, a_t = 1 by default); rgb' is the render through
 the view's learned gain and bias (the exposure model, ``TrainConfig.exposure``), or the
 render itself.
 
@@ -84,7 +85,8 @@ class TrainConfig:
     # changed"): tum_fr3_cabinet builds in 561 s instead of 730 (65-69k Gaussians) and Fine 1.05
     # -> 0.87 cm (seed 1: 0.97 -> 1.05), strecha / ngp_fox Fine 1.45 -> 1.60 / 0.196 -> 0.168 cm; but the generated
     # room's surfaces lose their opacity (landmarks 6394 -> 2212, Coarse 2.8 -> 13.6 cm, 2
-    # queries lost; 0.002: Fine 0.54 -> 0.84 cm), so it stays off by default
+    # queries lost; 0.002: Fine 0.54 -> 0.84 cm), so it stays off by default; with the
+    # opacity term below on, 0.01 is no better on the room or TUM (Fine 0.59, 1.24 cm)
     opacity_reg: float = 0.0
     # L1 of (1 - rendered alpha) over the training frame: every mapping pixel sees some
     # surface, so the map is pulled to opaque surfaces instead of stacks of half-transparent
@@ -92,8 +94,9 @@ class TrainConfig:
     # equivalent). Measured with the CPU defaults, 0 -> 0.1 (README "What changed"): the
     # generated room's held-out pixels behind alpha >= 0.95 21% -> 96%, `gsplatloc demo`
     # Coarse 2.83 -> 0.84, Base 0.56 -> 0.45, Fine 0.54 -> 0.49 cm; on the dev scenes
-    # (already ~95% opaque) Coarse per query x0.85, Fine x1.03, Base x1.12 (TUM's Base
-    # x1.25 on two seeds); 0.01: room Fine 0.46, Coarse 1.61 cm, dev scenes Fine x1.08
+    # (already ~95% opaque; 55 queries of five paired builds) Coarse per query x0.89, Fine
+    # x1.07, Base x1.14 (TUM's Base x1.25 on two seeds); 0.01: room Fine 0.46, Coarse 1.61
+    # cm, dev scenes (one seed each) Fine x1.08
     opaque_weight: float = 0.1
     # the term acts on pixels whose alpha is below this (1 = every pixel short of opaque).
     # 0.95 on the room (demo settings): Coarse 0.86, Base 0.46, Fine 0.51 cm (opaque share
