@@ -22,7 +22,8 @@ def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
     if getattr(args, "render_side", None):
         overrides["max_side"] = args.render_side
     # flags named as their TrainConfig field; None = not given (0 and False are values)
-    for name in ("depth_weight", "sparse_depth_weight", "opacity_reg", "opaque_weight", "exposure"):
+    for name in ("depth_weight", "sparse_depth_weight", "opacity_reg", "opaque_weight", "opaque_threshold",
+                 "exposure"):
         if getattr(args, name, None) is not None:
             overrides[name] = getattr(args, name)
     overrides["seed"] = getattr(args, "seed", 0)

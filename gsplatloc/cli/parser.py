@@ -72,6 +72,8 @@ def _add_build_map(sub) -> None:
                    help="weight of an L1 loss on the Gaussians' opacities (fewer half-transparent layers)")
     p.add_argument("--opaque-weight", type=float, default=None,
                    help="weight of an L1 loss on (1 - rendered alpha): opaque surfaces (0 = off)")
+    p.add_argument("--opaque-threshold", type=float, default=None,
+                   help="the opacity term pulls only pixels whose alpha is below this (default 1)")
     p.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=None,
                    help="learn a colour gain and bias per mapping image (auto-exposure cameras)")
     p.add_argument("--init-points", type=Path, default=None, help="initial point cloud (.ply/.pcd) in the scene's frame")

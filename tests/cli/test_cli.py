@@ -225,7 +225,7 @@ def test_ctrl_c_in_localize_exits_130_without_a_poses_file(room_map, room_scene,
 
 
 def test_build_map_training_flags_reach_the_config():
-    """--exposure / --no-exposure, --opacity-reg and --opaque-weight set the TrainConfig fields; without
+    """--exposure / --no-exposure, --opacity-reg, --opaque-weight and --opaque-threshold set the TrainConfig fields; without
     them the defaults stand."""
     from gsplatloc.cli import build_parser
     from gsplatloc.cli.commands import _train_config
@@ -240,3 +240,5 @@ def test_build_map_training_flags_reach_the_config():
     assert default.opaque_weight == TrainConfig().opaque_weight
     assert _train_config(parse("--opaque-weight", "0")).opaque_weight == 0.0
     assert _train_config(parse("--opaque-weight", "0.3")).opaque_weight == 0.3
+    assert default.opaque_threshold == TrainConfig().opaque_threshold
+    assert _train_config(parse("--opaque-threshold", "0.95")).opaque_threshold == 0.95
