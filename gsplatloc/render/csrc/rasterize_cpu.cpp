@@ -401,13 +401,21 @@ void sub_block_rows<float>(const TileLists<float>& tl, const std::vector<int>& l
   for (int l : lst) {
     if (!alive) break;
     const Packed<float>& e = tl.g[l];
+    vfN q[NV];
+    viN near{};
+    for (int k = 0; k < NV; ++k) {
+      const vfN dx = px[k] - e.mx, dy = py[k] - e.my;
+      q[k] = e.a * dx * dx + (2.0f * e.b) * dx * dy + e.c * dy * dy;
+      near |= q[k] <= e.qmax;
+    }
+    // no pixel centre inside its ellipse {alpha >= 1/255} (the culling box holds the
+    // ellipse, not only it): no row, nothing changes; skip the exp
+    if (!lane_bits(near)) continue;
     vfN wt[NV], a[NV];
     uint32_t bits = 0, still = 0;
     for (int k = 0; k < NV; ++k) {
-      const vfN dx = px[k] - e.mx, dy = py[k] - e.my;
-      const vfN q = e.a * dx * dx + (2.0f * e.b) * dx * dy + e.c * dy * dy;
-      vfN ak = e.o * exp_neg_v(-0.5f * q);
-      ak = q <= e.qmax ? ak : vfN{};
+      vfN ak = e.o * exp_neg_v(-0.5f * q[k]);
+      ak = q[k] <= e.qmax ? ak : vfN{};
       ak = ak < float(ALPHA_MAX) ? ak : vfN{} + float(ALPHA_MAX);
       const vfN nT = T[k] * (1.0f - ak);
       const viN use = live[k] & (ak >= float(ALPHA_MIN));
