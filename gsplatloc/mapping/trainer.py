@@ -100,7 +100,9 @@ class TrainConfig:
     opaque_weight: float = 0.1
     # the term acts on pixels whose alpha is below this (1 = every pixel short of opaque).
     # 0.95 on the room (demo settings): Coarse 0.86, Base 0.46, Fine 0.51 cm (opaque share
-    # 82 %), nearly the L1's gains while it leaves the dev scenes' ~95 % opaque pixels alone
+    # 82 %), nearly the L1's gains while it leaves the dev scenes' ~95 % opaque pixels alone;
+    # but on the six dev-scene builds (three scenes x seeds 0, 1) against 1.0, medians
+    # Coarse x1.15, Base x0.95, Fine x1.09 (rotation x1.11): 1.0 stays the default
     opaque_threshold: float = 1.0
     init_opacity: float = 0.1
     max_init_points: int = 100_000
