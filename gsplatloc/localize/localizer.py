@@ -155,6 +155,15 @@ class LocalizerConfig:
     # generated room one query of 18 gains 4.1 dB (26.2 -> 30.3) and now stays at its
     # matched pose (room Fine 0.437 -> 0.466 cm). None: always warp, then gate
     fine_warp_skip_margin: Optional[float] = 1.5
+    # ... and "auto" also warps, keeping the warp's pose whatever the PSNR, where the query
+    # is no sharper than the map renders it: its sharpness (Localizer.sharpness_ratio, at
+    # Fine's pose) at most this many times the render's; None = the PSNR gate alone.
+    # Measured at the true poses: strecha_entry-P10 0.91-1.09 (aligned PSNR ~26 dB: the
+    # PSNR gate had kept the warp off, yet Base beat Fine there), ngp_fox 1.0-1.75, the
+    # generated room 1.03-1.34, tum_fr3_cabinet 1.8-4.2 (noisy Kinect frames, where the
+    # warp hurts). With 1.5: strecha Fine per query x0.77 / x0.86 (12 queries, 4 builds; 9
+    # better), the room's Fine 0.49 -> 0.46 cm, ngp_fox and TUM unchanged (README)
+    fine_warp_max_sharpness: Optional[float] = 1.5
     # ... the joint optimum kept only if it raises the photometric loss by at most this
     # fraction (measured: 0.90-1.15 on tum_fr3_cabinet, > 2.0 on a 400-iteration map whose
     # rendered features pull Fine off)
@@ -183,7 +192,7 @@ class LocalizerConfig:
                                "landmark_reproj_error", "fine_top_k", "fine_landmark_reproj_error"),
                      nonnegative=("fine_iterations", "fine_stop_translation", "fine_stop_rotation_deg", "min_opacity",
                                   "fine_depth_reuse_px",
-                                  "fine_warp_skip_margin",
+                                  "fine_warp_skip_margin", "fine_warp_max_sharpness",
                                   "geo_tolerance"),
                      unit=("ratio", "fine_min_alpha", "hypotheses_below_ratio", "verify_scale", "fine_scale",
                            "fine_landmark_ratio"))
@@ -631,6 +640,30 @@ class Localizer:
         mse = aligned_mse(out.rgb.clamp(0, 1)[ok], query.to(out.rgb.device)[ok])
         return -10.0 * float(np.log10(max(mse, 1e-12)))
 
+    def sharpness_ratio(self, query: torch.Tensor, reference) -> float:
+        """How much sharper the query [H,W,3] in [0,1] is than the map's render of it
+        (``reference``: a :meth:`warp_reference`): the ratio of the two images' mean squared
+        grey-level gradient over their grey-level variance (so exposure does not enter), on
+        the pixels the map covers (alpha >= the warp's min_alpha, 2 px in from the edge of
+        that area). Sensor noise and detail the map lacks raise it; alignment barely moves
+        it (no ground truth involved). nan when the map covers too few pixels."""
+        query, _, _, _, out = reference
+        cover = (out.alpha >= self.config.warp.min_alpha).float()[None, None]
+        ok = (-F.max_pool2d(-cover, 5, stride=1, padding=2))[0, 0] > 0.5
+        ok[[0, -1], :] = False
+        ok[:, [0, -1]] = False
+        if int(ok.sum()) < MIN_VALID_PIXELS:
+            return float("nan")
+
+        def sharpness(img: torch.Tensor) -> float:
+            g = img.double().mean(-1)
+            gx = 0.5 * (g[1:-1, 2:] - g[1:-1, :-2])
+            gy = 0.5 * (g[2:, 1:-1] - g[:-2, 1:-1])
+            inner = ok[1:-1, 1:-1]
+            return float((gx[inner] ** 2 + gy[inner] ** 2).mean() / g[ok].var().clamp_min(1e-12))
+
+        return sharpness(query.to(out.rgb.device)) / max(sharpness(out.rgb.clamp(0, 1)), 1e-12)
+
     # ------------------------------------------------------------------ entry points
     def localize(self, image: np.ndarray, K: np.ndarray, variant: str = "base",
                  prior: Optional[tuple[np.ndarray, np.ndarray]] = None, name: str = "query",
@@ -752,6 +785,10 @@ class Localizer:
             query = q.tensor.permute(1, 2, 0)
             ref = self.warp_reference(query, R, t, q.K, W, H, tv)
             skip = False
+            if gate and cfg.fine_warp_max_sharpness is not None:
+                d["warp_sharpness_ratio"] = self.sharpness_ratio(query, ref)
+                if d["warp_sharpness_ratio"] <= cfg.fine_warp_max_sharpness:
+                    gate = False  # the map renders what the camera sees: warp, as Base
             if gate and cfg.fine_warp_skip_margin is not None:
                 d["warp_psnr_before"] = self.aligned_psnr(query, R, t, q.K, W, H, tv, reference=ref)
                 skip = d["warp_psnr_before"] < cfg.fine_warp_min_psnr - cfg.fine_warp_skip_margin

@@ -158,3 +158,54 @@ def test_query_with_other_intrinsics(room_localizer, room_scene):
     assert e_other[0] < 0.03 and e_other[1] < 0.8, (e_base, e_other)
     wrong = room_localizer.localize(zoom, f.camera.K, variant="base")
     assert not wrong.localized or pose_errors(wrong.R, wrong.t, f.R, f.t)[0] > 0.1
+
+
+def test_sharpness_ratio_sees_noise_and_blur_not_exposure(room_localizer, room_scene):
+    """Localizer.sharpness_ratio (Fine's sharpness gate): a query rendered by the ray caster
+    against the map's render at the true pose; added sensor noise raises the ratio, a blur
+    lowers it, a gain and bias leave it, and so does a small misalignment."""
+    import torch
+
+    import torch.nn.functional as F
+
+    from gsplatloc.localize.localizer import _Timer
+
+    loc = room_localizer
+    f = room_scene.queries[0]
+    img = torch.as_tensor(f.load_image(), dtype=torch.float32) / 255
+    h, w = img.shape[:2]
+    timer = _Timer(torch.device("cpu"))
+
+    def ratio(q, R=f.R, t=f.t):
+        ref = loc.warp_reference(q, R, t, f.camera.K, w, h, timer)
+        return loc.sharpness_ratio(ref[0], ref)
+
+    r0 = ratio(img)
+    noisy = (img + 0.05 * torch.randn(img.shape, generator=torch.Generator().manual_seed(0))).clamp(0, 1)
+    assert ratio(noisy) > 1.5 * r0, (ratio(noisy), r0)
+    blurred = F.avg_pool2d(img.permute(2, 0, 1)[None], 3, stride=1, padding=1, count_include_pad=False)[0]
+    blurred = blurred.permute(1, 2, 0).contiguous()
+    assert ratio(blurred) < 0.7 * r0, (ratio(blurred), r0)
+    assert abs(ratio(0.7 * img + 0.1) / r0 - 1) < 0.02
+    R1 = rotation_from_axis_angle(np.radians([0.3, -0.2, 0.2])) @ f.R
+    assert abs(ratio(img, R1, f.t) / r0 - 1) < 0.15, (ratio(img, R1, f.t), r0)
+
+
+def test_fine_warp_sharpness_gate(room_localizer, room_scene):
+    """fine_warp_max_sharpness: with a limit every query's ratio meets, Fine keeps its warp
+    (as Base does); with 0 the PSNR gate alone decides, as without the option."""
+    import dataclasses
+
+    from gsplatloc.localize import Localizer
+
+    f = room_scene.queries[1]
+    img = f.load_image()
+    for limit, always in ((1e6, True), (0.0, False)):
+        cfg = dataclasses.replace(room_localizer.config, fine_warp_max_sharpness=limit)
+        loc = Localizer(room_localizer.map, device="cpu", config=cfg)
+        d = loc.localize(img, f.camera.K, variant="fine").diagnostics
+        assert np.isfinite(d["warp_sharpness_ratio"]) and d["warp_sharpness_ratio"] > 0
+        if always:
+            assert "fine_warp_kept" not in d and "warp_loss" in d, d.keys()
+        else:
+            assert "fine_warp_kept" in d
