@@ -24,7 +24,8 @@ import torch.nn.functional as F
 from ..errors import GsplatlocError
 from ..features import get_extractor, image_to_tensor
 from ..features.xfeat import Keypoints
-from ..geometry import camera_center, resize_intrinsics, rot90_camera, rotation_angle_deg, rotmat_to_quat
+from ..geometry import (camera_center, orthonormalize, resize_intrinsics, rot90_camera, rotation_angle_deg,
+                        rotmat_to_quat)
 from ..mapping.gaussians import GaussianMap
 from ..mapping.losses import aligned_mse
 from ..util import resolve_device
@@ -164,6 +165,12 @@ class LocalizerConfig:
     # warp hurts). With 1.5: strecha Fine per query x0.77 / x0.86 (12 queries, 4 builds; 9
     # better), the room's Fine 0.49 -> 0.46 cm, ngp_fox and TUM unchanged (README)
     fine_warp_max_sharpness: Optional[float] = 1.5
+    # Fine's pose is the mean of its own refined pose and Base's (the warp from the Coarse
+    # pose, run inside Fine): centres averaged, rotations by their chordal mean. The two
+    # refinements' errors are partly independent: per query against Fine alone strecha
+    # x0.79 / x0.84, ngp_fox x0.93 / x0.93, tum x0.99 (rotation x0.89), the generated room
+    # x1.02 (README "What changed"), for one more warp (+0.2-0.3 s)
+    fine_mean_with_base: bool = True
     # ... the joint optimum kept only if it raises the photometric loss by at most this
     # fraction (measured: 0.90-1.15 on tum_fr3_cabinet, > 2.0 on a 400-iteration map whose
     # rendered features pull Fine off)
@@ -773,6 +780,7 @@ class Localizer:
         tv.t = dict(shared)
         t_v = time.perf_counter()
         H, W = q.image.shape[:2]
+        R_start, t_start = R, t
         if v == "fine" and q.kp is not None and len(q.kp) >= self.config.pnp.min_inliers:
             R, t, n = self.fine(q.kp_fine, R, t, q.K, W, H, tv, d, image=q.image)
             d["fine_pose"] = q.unroll(R, t)
@@ -803,11 +811,24 @@ class Localizer:
                     d["fine_warp_kept"] = d["warp_psnr"] >= cfg.fine_warp_min_psnr
                     if not d["fine_warp_kept"]:
                         R, t = Rf, tf
+        if v == "fine" and self.config.fine_mean_with_base and d.get("fine_matches") is not None:
+            query = q.tensor.permute(1, 2, 0)
+            Rb, tb = self.warp(query, R_start, t_start, q.K, W, H, tv, {})
+            d["fine_base_pose"] = q.unroll(Rb, tb)
+            R, t = _mean_pose((R, t), (Rb, tb))
         tv.t["total"] = shared_elapsed + (time.perf_counter() - t_v)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             return LocalizationResult(name, False, None, None, n, tv.t, d, "non-finite pose")
         R, t = q.unroll(R, t)
         return LocalizationResult(name, True, R, t, n, tv.t, d)
+
+
+def _mean_pose(a: tuple, b: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of two world-to-camera poses (R [3,3], t [3]): the centres' midpoint and the
+    rotations' chordal mean (the rotation nearest (R_a + R_b) / 2)."""
+    R = orthonormalize(0.5 * (np.asarray(a[0], np.float64) + np.asarray(b[0], np.float64)))
+    C = 0.5 * (camera_center(*a) + camera_center(*b))
+    return R, -R @ C
 
 
 def _shift_px(a: tuple, b: tuple, K: np.ndarray, depth: np.ndarray) -> float:

@@ -188,14 +188,14 @@ def test_fine_skips_the_warp_its_gate_would_undo(room_scene, room_map):
     """``fine_warp="auto"`` scores the render at Fine's matched pose first: below
     fine_warp_min_psnr - fine_warp_skip_margin the warp is skipped and the matched pose
     kept -- the pose the gate gives after a warp it undoes; above, the warp runs. (The
-    sharpness gate, which warps the room's sharp queries before any PSNR test, is off here:
-    test_localize.py tests it.)"""
+    sharpness gate, which warps the room's sharp queries before any PSNR test, and the mean
+    with Base's pose are off here: test_localize.py tests them.)"""
     gm = room_map[0]
     f = room_scene.queries[1]
     img, Kq = f.load_image(), f.camera.K
 
     def fine(**cfg):
-        cfg = LocalizerConfig(fine_warp_max_sharpness=None, **cfg)
+        cfg = LocalizerConfig(fine_warp_max_sharpness=None, fine_mean_with_base=False, **cfg)
         return Localizer(gm, "cpu", cfg).localize(img, Kq, variant="fine")
 
     skipped = fine(fine_warp_min_psnr=100.0)  # no render explains a query at 100 dB

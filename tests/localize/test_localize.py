@@ -209,3 +209,44 @@ def test_fine_warp_sharpness_gate(room_localizer, room_scene):
             assert "fine_warp_kept" not in d and "warp_loss" in d, d.keys()
         else:
             assert "fine_warp_kept" in d
+
+
+def test_mean_pose_is_the_midpoint():
+    """_mean_pose: the centres' midpoint, and for two rotations about one axis the rotation
+    halfway between them."""
+    from gsplatloc.geometry import camera_center, rotation_angle_deg
+    from gsplatloc.localize.localizer import _mean_pose
+
+    axis = np.array([0.2, -0.5, 0.84])
+    axis /= np.linalg.norm(axis)
+    Ra, Rb = rotation_from_axis_angle(0.1 * axis), rotation_from_axis_angle(0.5 * axis)
+    Ca, Cb = np.array([1.0, 2.0, 3.0]), np.array([1.2, 1.8, 3.4])
+    R, t = _mean_pose((Ra, -Ra @ Ca), (Rb, -Rb @ Cb))
+    np.testing.assert_allclose(camera_center(R, t), 0.5 * (Ca + Cb), atol=1e-12)
+    np.testing.assert_allclose(R, rotation_from_axis_angle(0.3 * axis), atol=1e-12)
+    assert rotation_angle_deg(R, Ra) == pytest.approx(rotation_angle_deg(R, Rb), abs=1e-9)
+
+
+def test_fine_is_the_mean_of_its_pose_and_bases(room_localizer, room_scene):
+    """fine_mean_with_base: Fine's pose is the mean of the pose Fine gives without it and of
+    Base's (the same warp from the Coarse pose), and its time includes that warp."""
+    import dataclasses
+
+    from gsplatloc.localize import Localizer
+    from gsplatloc.localize.localizer import _mean_pose
+
+    f = room_scene.queries[2]
+    img = f.load_image()
+    run = {}
+    for on in (True, False):
+        cfg = dataclasses.replace(room_localizer.config, fine_mean_with_base=on)
+        run[on] = Localizer(room_localizer.map, device="cpu", config=cfg).localize_variants(
+            img, f.camera.K, ("base", "fine"))
+    d = run[True]["fine"].diagnostics
+    np.testing.assert_allclose(d["fine_base_pose"][0], run[True]["base"].R, atol=1e-6)
+    np.testing.assert_allclose(d["fine_base_pose"][1], run[True]["base"].t, atol=1e-6)
+    R, t = _mean_pose((run[False]["fine"].R, run[False]["fine"].t), (run[True]["base"].R, run[True]["base"].t))
+    np.testing.assert_allclose(run[True]["fine"].R, R, atol=1e-6)
+    np.testing.assert_allclose(run[True]["fine"].t, t, atol=1e-6)
+    assert "fine_base_pose" not in run[False]["fine"].diagnostics
+    assert run[True]["fine"].timing["refine"] > run[False]["fine"].timing["refine"]
