@@ -39,9 +39,12 @@ def test_base_and_fine_refine_coarse(room_report):
     v = room_report["variants"]
     c, b, f = (v[k]["median_translation_cm"] for k in ("coarse", "base", "fine"))
     # (at most 0.37-0.38 over seeds 0-5 below, both releases; on seed 6 of the previous
-    # release, whose Coarse was unusually good, 2.52 cm, Base / Coarse 0.52)
-    assert b < 0.7 * c, (c, b)
-    assert f < 0.7 * c, (c, f)
+    # release, whose Coarse was unusually good, 2.52 cm, Base / Coarse 0.52). With the
+    # opacity term Coarse is better (benchmarks/trained_map_margins.py 0 1 2 3 4 5 6 7:
+    # Coarse 1.72-3.07 cm, Base 0.87-1.49, Fine, the mean with Base's pose, 0.68-1.29);
+    # Base / Coarse 0.38-0.66 and 0.85 (seed 3), Fine / Coarse 0.31-0.66 and 0.71 (seed 3)
+    assert b < 0.95 * c, (c, b)
+    assert f < 0.85 * c, (c, f)
     assert v["base"]["median_rotation_deg"] < v["coarse"]["median_rotation_deg"]
     assert v["fine"]["median_rotation_deg"] < v["coarse"]["median_rotation_deg"]
     # centimetres / degrees on a 256x192 image of a 5 m room. Over six builds of the map
