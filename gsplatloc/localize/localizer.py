@@ -33,7 +33,7 @@ from ..util.config import ConfigError, check_config
 from ..util.constants import REFERENCE_SIDE_PX
 from .matching import match_descriptors, normalize_features
 from .pnp import PnPConfig, PnPResult, solve_pnp
-from .warp import WarpConfig, refine
+from .warp import WarpConfig, _gradients, refine
 
 VARIANTS = ("coarse", "base", "fine")
 STAGES = ("features", "matching", "pnp", "render", "refine", "total")
@@ -664,10 +664,8 @@ class Localizer:
 
         def sharpness(img: torch.Tensor) -> float:
             g = img.double().mean(-1)
-            gx = 0.5 * (g[1:-1, 2:] - g[1:-1, :-2])
-            gy = 0.5 * (g[2:, 1:-1] - g[:-2, 1:-1])
-            inner = ok[1:-1, 1:-1]
-            return float((gx[inner] ** 2 + gy[inner] ** 2).mean() / g[ok].var().clamp_min(1e-12))
+            e = (_gradients(g[None, None])[0] ** 2).sum(0)  # the warp's central differences
+            return float(e[ok].mean() / g[ok].var().clamp_min(1e-12))
 
         return sharpness(query.to(out.rgb.device)) / max(sharpness(out.rgb.clamp(0, 1)), 1e-12)
 
@@ -785,12 +783,12 @@ class Localizer:
             R, t, n = self.fine(q.kp_fine, R, t, q.K, W, H, tv, d, image=q.image)
             d["fine_pose"] = q.unroll(R, t)
         warp = self.config.fine_warp if d.get("fine_matching") == "landmarks" else "on"
+        query = q.tensor.permute(1, 2, 0)
         if v == "base" or (v == "fine" and warp != "off"):
             cfg = self.config
             geo = d.get("fine_matches") if v == "fine" and cfg.fine_geometric else None
             # (when Fine's matching found no pose, the warp's is the only refinement)
             gate = v == "fine" and warp == "auto" and d.get("fine_matches") is not None
-            query = q.tensor.permute(1, 2, 0)
             ref = self.warp_reference(query, R, t, q.K, W, H, tv)
             skip = False
             if gate and cfg.fine_warp_max_sharpness is not None:
@@ -812,7 +810,6 @@ class Localizer:
                     if not d["fine_warp_kept"]:
                         R, t = Rf, tf
         if v == "fine" and self.config.fine_mean_with_base and d.get("fine_matches") is not None:
-            query = q.tensor.permute(1, 2, 0)
             Rb, tb = self.warp(query, R_start, t_start, q.K, W, H, tv, {})
             d["fine_base_pose"] = q.unroll(Rb, tb)
             R, t = _mean_pose((R, t), (Rb, tb))
