@@ -33,7 +33,7 @@ from ..util.config import ConfigError, check_config
 from ..util.constants import REFERENCE_SIDE_PX
 from .matching import match_descriptors, normalize_features
 from .pnp import PnPConfig, PnPResult, solve_pnp
-from .warp import WarpConfig, _gradients, refine
+from .warp import WarpConfig, refine, sharpness_ratio
 
 VARIANTS = ("coarse", "base", "fine")
 STAGES = ("features", "matching", "pnp", "render", "refine", "total")
@@ -649,25 +649,13 @@ class Localizer:
 
     def sharpness_ratio(self, query: torch.Tensor, reference) -> float:
         """How much sharper the query [H,W,3] in [0,1] is than the map's render of it
-        (``reference``: a :meth:`warp_reference`): the ratio of the two images' mean squared
-        grey-level gradient over their grey-level variance (so exposure does not enter), on
-        the pixels the map covers (alpha >= the warp's min_alpha, 2 px in from the edge of
-        that area). Sensor noise and detail the map lacks raise it; alignment barely moves
-        it (no ground truth involved). nan when the map covers too few pixels."""
+        (``reference``: a :meth:`warp_reference`), by :func:`gsplatloc.localize.warp.sharpness_ratio`
+        on the pixels the map covers (alpha >= the warp's min_alpha). Sensor noise and
+        detail the map lacks raise it; alignment barely moves it (no ground truth
+        involved). nan when the map covers too few pixels."""
         query, _, _, _, out = reference
-        cover = (out.alpha >= self.config.warp.min_alpha).float()[None, None]
-        ok = (-F.max_pool2d(-cover, 5, stride=1, padding=2))[0, 0] > 0.5
-        ok[[0, -1], :] = False
-        ok[:, [0, -1]] = False
-        if int(ok.sum()) < MIN_VALID_PIXELS:
-            return float("nan")
-
-        def sharpness(img: torch.Tensor) -> float:
-            g = img.double().mean(-1)
-            e = (_gradients(g[None, None])[0] ** 2).sum(0)  # the warp's central differences
-            return float(e[ok].mean() / g[ok].var().clamp_min(1e-12))
-
-        return sharpness(query.to(out.rgb.device)) / max(sharpness(out.rgb.clamp(0, 1)), 1e-12)
+        return sharpness_ratio(query.to(out.rgb.device), out.rgb.clamp(0, 1), out.alpha,
+                               self.config.warp.min_alpha, MIN_VALID_PIXELS)
 
     # ------------------------------------------------------------------ entry points
     def localize(self, image: np.ndarray, K: np.ndarray, variant: str = "base",

@@ -103,6 +103,38 @@ def _gradients(img: torch.Tensor) -> torch.Tensor:
     return torch.cat([gx, gy], dim=1)
 
 
+def _sharpness(grey: torch.Tensor, ok: torch.Tensor) -> float:
+    """Mean squared central-difference gradient (:func:`_gradients`) over the variance of
+    a grey image [H,W] on the pixels ``ok`` [H,W] (bool, none on the image's border): a
+    contrast-free measure of fine structure."""
+    gx = 0.5 * (grey[1:-1, 2:] - grey[1:-1, :-2])
+    gy = 0.5 * (grey[2:, 1:-1] - grey[:-2, 1:-1])
+    m = ok.to(grey.dtype)
+    n = float(m.sum())
+    e = float(((gx * gx + gy * gy) * m[1:-1, 1:-1]).sum()) / n
+    mean = float((grey * m).sum()) / n
+    var = float(((grey - mean) ** 2 * m).sum()) / max(n - 1.0, 1.0)
+    return e / max(var, 1e-12)
+
+
+def sharpness_ratio(query: torch.Tensor, rgb: torch.Tensor, alpha: torch.Tensor, min_alpha: float,
+                    min_pixels: int = 50) -> float:
+    """How much sharper the query [H,W,C] is than a render of it (rgb [H,W,C], alpha [H,W],
+    the same size): the ratio of the two images' :func:`_sharpness` (grey = channel mean)
+    on the pixels the render covers (alpha >= min_alpha, 2 px in from the edge of that
+    area). Exposure cancels, a small misalignment barely moves it; sensor noise and detail
+    the map lacks raise it, blur lowers it. nan when fewer than ``min_pixels`` are covered."""
+    cover = (alpha >= min_alpha).float()[None, None]
+    # eroded by 2 px: the 5 x 5 mean of the cover is 1 (image borders do not erode)
+    ok = F.avg_pool2d(cover, 5, stride=1, padding=2, count_include_pad=False)[0, 0] > 1.0 - 1e-4
+    ok[[0, -1], :] = False
+    ok[:, [0, -1]] = False
+    if int(ok.sum()) < min_pixels:
+        return float("nan")
+    q = _sharpness(query.float().mean(-1), ok)
+    return q / max(_sharpness(rgb.float().mean(-1), ok), 1e-12)
+
+
 def _downsample(img: torch.Tensor) -> torch.Tensor:
     return F.avg_pool2d(img, 2, ceil_mode=False)
 
