@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal, Optional
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -172,6 +173,14 @@ class _Level:
         return self.query[0].permute(1, 2, 0).contiguous()
 
 
+def _top_indices(score: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the k largest entries of score [N] (k < N), in ascending order."""
+    if score.device.type == "cpu":  # a partition, O(N): 1 ms against topk's 7 for 30k of 300k
+        part = np.argpartition(-score.numpy(), k - 1)[:k]
+        return torch.from_numpy(np.sort(part))
+    return score.topk(k, sorted=False).indices.sort().values
+
+
 def _select_pixels(rgb: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, K: torch.Tensor,
                    cfg: WarpConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Reference pixels worth warping -> (points [P,3] in the reference camera, colours [P,C])."""
@@ -180,16 +189,20 @@ def _select_pixels(rgb: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, 
     valid = (d > 0) & (alpha[0, 0] >= cfg.min_alpha)
     # depth edges: a relative jump to any 4-neighbour
     dp = F.pad(d[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
-    jump = torch.stack([(dp[1:-1, 2:] - d).abs(), (dp[1:-1, :-2] - d).abs(),
-                        (dp[2:, 1:-1] - d).abs(), (dp[:-2, 1:-1] - d).abs()]).max(0).values
+    jump = torch.maximum(torch.maximum((dp[1:-1, 2:] - d).abs(), (dp[1:-1, :-2] - d).abs()),
+                         torch.maximum((dp[2:, 1:-1] - d).abs(), (dp[:-2, 1:-1] - d).abs()))
     valid &= jump < cfg.max_depth_edge * d.clamp_min(1e-6)
     valid[0, :] = valid[-1, :] = False
     valid[:, 0] = valid[:, -1] = False
-    g = _gradients(rgb)[0].abs().sum(0)  # gradient energy [H,W]
     idx = valid.reshape(-1).nonzero()[:, 0]
     if idx.numel() > cfg.max_pixels:
-        score = g.reshape(-1)[idx]
-        idx = idx[score.topk(cfg.max_pixels).indices]
+        # the strongest gradients (|d/dx| + |d/dy| of the central differences, summed over
+        # channels; the border is invalid above), kept in raster order
+        r = rgb[0]
+        g = torch.zeros_like(d)
+        g[1:-1, 1:-1] = 0.5 * ((r[:, 1:-1, 2:] - r[:, 1:-1, :-2]).abs().sum(0)
+                               + (r[:, 2:, 1:-1] - r[:, :-2, 1:-1]).abs().sum(0))
+        idx = idx[_top_indices(g.reshape(-1)[idx], cfg.max_pixels)]
     v = torch.div(idx, W, rounding_mode="floor")
     u = idx % W
     z = d.reshape(-1)[idx]
@@ -200,9 +213,30 @@ def _select_pixels(rgb: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, 
     return X, colours
 
 
+def _downsample_hwc(img: torch.Tensor) -> torch.Tensor:
+    """[H,W,C] -> the means of its 2 x 2 blocks [H//2,W//2,C] (an odd last row / column dropped)."""
+    h, w = img.shape[0] // 2, img.shape[1] // 2
+    a, b = img[0:2 * h:2], img[1:2 * h:2]
+    return 0.25 * ((a[:, 0:2 * w:2] + a[:, 1:2 * w:2]) + (b[:, 0:2 * w:2] + b[:, 1:2 * w:2]))
+
+
+def _with_gradients_hwc(img: torch.Tensor) -> torch.Tensor:
+    """[H,W,C] -> [H,W,3C] contiguous: colours, d/dx per channel, d/dy per channel
+    (:func:`_gradients`' central differences, channels last)."""
+    H, W, C = img.shape
+    out = img.new_zeros(H, W, 3 * C)
+    out[..., :C] = img
+    out[:, 1:-1, C:2 * C] = 0.5 * (img[:, 2:] - img[:, :-2])
+    out[1:-1, :, 2 * C:] = 0.5 * (img[2:] - img[:-2])
+    return out
+
+
 def _pyramid(query: torch.Tensor, rgb: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, K: torch.Tensor,
-             cfg: WarpConfig, levels: int) -> list[_Level]:
-    q = _to_chw(query)
+             cfg: WarpConfig, levels: int, dtype: Optional[torch.dtype] = None) -> list[_Level]:
+    """Coarse-to-fine levels; the query's colours and gradients are built in ``dtype``
+    (default: the query's), channels last, and each level's ``query`` is a [1,3C,H,W]
+    view of them (``query_hwc`` then costs no copy)."""
+    q = query.to(dtype or query.dtype)
     r = _to_chw(rgb)
     dep = depth[None, None]
     al = alpha[None, None]
@@ -210,15 +244,15 @@ def _pyramid(query: torch.Tensor, rgb: torch.Tensor, depth: torch.Tensor, alpha:
     Kl = K.clone()
     for lvl in range(levels):
         if lvl > 0:
-            q, r = _downsample(q), _downsample(r)
+            q, r = _downsample_hwc(q), _downsample(r)
             dep, al = _downsample_depth(dep, al)
             Kl = Kl.clone()
             Kl[:2] *= 0.5  # exact in the COLMAP convention
-        H, W = q.shape[-2:]
+        H, W = q.shape[:2]
         if lvl > 0 and min(H, W) < 32:  # too coarse to carry structure
             break
         X, ref = _select_pixels(r, dep, al, Kl, cfg)
-        out.append(_Level(Kl, W, H, torch.cat([q, _gradients(q)], dim=1), X, ref))
+        out.append(_Level(Kl, W, H, _with_gradients_hwc(q).permute(2, 0, 1)[None], X, ref))
     return out[::-1]  # coarse to fine
 
 
@@ -513,7 +547,7 @@ def refine_gauss_newton(query: torch.Tensor, rgb: torch.Tensor, depth: torch.Ten
     cfg = cfg or WarpConfig()
     dev = query.device
     dtype = torch.float64 if dev.type == "cpu" else torch.float32
-    levels = _pyramid(query.float(), rgb.float(), depth.float(), alpha.float(), K.float(), cfg, cfg.levels)
+    levels = _pyramid(query.float(), rgb.float(), depth.float(), alpha.float(), K.float(), cfg, cfg.levels, dtype)
     for level in levels:
         level.X, level.ref, level.query, level.K = (x.to(dtype) for x in (level.X, level.ref, level.query, level.K))
     finest = levels[-1]
