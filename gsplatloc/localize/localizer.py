@@ -171,6 +171,17 @@ class LocalizerConfig:
     # x0.79 / x0.84, ngp_fox x0.93 / x0.93, tum x0.99 (rotation x0.89), the generated room
     # x1.02 (README "What changed"), for one more warp (+0.2-0.3 s)
     fine_mean_with_base: bool = True
+    # ... and where Fine's own warp was gated off (skipped or undone by the PSNR gate: the
+    # map's photometry does not explain the query), the Coarse pose joins the mean as a
+    # third estimate if it agrees with the other two: its centre within this many times
+    # their centres' distance of their midpoint (a Coarse far off them is left out); None =
+    # never. Measured over the queries whose warp was gated off (per query against the
+    # mean of two; README "What changed"): tum_fr3_cabinet, 2 builds, 28 queries: always
+    # x0.92 / x0.92, agreeing within 1.5 x0.94 / x0.94, within 1 x0.97 / x0.99; the
+    # generated test room's 400-iteration maps, 8 builds, 5 queries: always x1.72 / x1.84
+    # (a Coarse 6.8 cm off where the others are 2), within 1.5 or 1 x1.00 / x1.00, within 2
+    # x1.23. Medians tum 1.044 / 0.573 -> 0.869 / 0.548 and 0.855 / 0.518 -> 0.789 / 0.463
+    fine_mean_with_coarse: Optional[float] = 1.5
     # ... the joint optimum kept only if it raises the photometric loss by at most this
     # fraction (measured: 0.90-1.15 on tum_fr3_cabinet, > 2.0 on a 400-iteration map whose
     # rendered features pull Fine off)
@@ -199,7 +210,7 @@ class LocalizerConfig:
                                "landmark_reproj_error", "fine_top_k", "fine_landmark_reproj_error"),
                      nonnegative=("fine_iterations", "fine_stop_translation", "fine_stop_rotation_deg", "min_opacity",
                                   "fine_depth_reuse_px",
-                                  "fine_warp_skip_margin", "fine_warp_max_sharpness",
+                                  "fine_warp_skip_margin", "fine_warp_max_sharpness", "fine_mean_with_coarse",
                                   "geo_tolerance"),
                      unit=("ratio", "fine_min_alpha", "hypotheses_below_ratio", "verify_scale", "fine_scale",
                            "fine_landmark_ratio"))
@@ -800,7 +811,16 @@ class Localizer:
         if v == "fine" and self.config.fine_mean_with_base and d.get("fine_matches") is not None:
             Rb, tb = self.warp(query, R_start, t_start, q.K, W, H, tv, {})
             d["fine_base_pose"] = q.unroll(Rb, tb)
-            R, t = _mean_pose((R, t), (Rb, tb))
+            poses = [(R, t), (Rb, tb)]
+            agree = self.config.fine_mean_with_coarse
+            if agree is not None and d.get("fine_warp_kept") is False:  # the photometry is not trusted
+                C_own, C_base = camera_center(R, t), camera_center(Rb, tb)
+                off = float(np.linalg.norm(camera_center(R_start, t_start) - 0.5 * (C_own + C_base)))
+                d["fine_coarse_offset"] = off / max(float(np.linalg.norm(C_own - C_base)), 1e-12)
+                if d["fine_coarse_offset"] <= agree:
+                    poses.append((R_start, t_start))
+            d["fine_mean_of"] = len(poses)
+            R, t = _mean_pose(*poses)
         tv.t["total"] = shared_elapsed + (time.perf_counter() - t_v)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             return LocalizationResult(name, False, None, None, n, tv.t, d, "non-finite pose")
@@ -808,11 +828,11 @@ class Localizer:
         return LocalizationResult(name, True, R, t, n, tv.t, d)
 
 
-def _mean_pose(a: tuple, b: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """Mean of two world-to-camera poses (R [3,3], t [3]): the centres' midpoint and the
-    rotations' chordal mean (the rotation nearest (R_a + R_b) / 2)."""
-    R = orthonormalize(0.5 * (np.asarray(a[0], np.float64) + np.asarray(b[0], np.float64)))
-    C = 0.5 * (camera_center(*a) + camera_center(*b))
+def _mean_pose(*poses: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of world-to-camera poses (R [3,3], t [3]): the centres' mean and the
+    rotations' chordal mean (the rotation nearest the mean of the matrices)."""
+    R = orthonormalize(sum(np.asarray(p[0], np.float64) for p in poses) / len(poses))
+    C = sum(camera_center(*p) for p in poses) / len(poses)
     return R, -R @ C
 
 

@@ -253,3 +253,60 @@ def test_fine_is_the_mean_of_its_pose_and_bases(room_localizer, room_scene):
     np.testing.assert_allclose(run[True]["fine"].t, t, atol=1e-6)
     assert "fine_base_pose" not in run[False]["fine"].diagnostics
     assert run[True]["fine"].timing["refine"] > run[False]["fine"].timing["refine"]
+
+
+def test_mean_pose_of_three():
+    """_mean_pose of three poses: the centres' centroid; three rotations about one axis at
+    0.1, 0.3, 0.8 rad give the rotation about it by the chordal mean's angle (mean of
+    cos / sin), which for these is within 1e-3 rad of the arithmetic mean 0.4."""
+    from gsplatloc.geometry import camera_center
+    from gsplatloc.localize.localizer import _mean_pose
+
+    axis = np.array([0.6, 0.0, 0.8])
+    angles = (0.1, 0.3, 0.8)
+    Cs = [np.array([1.0, 2.0, 3.0]), np.array([1.3, 1.7, 3.1]), np.array([0.8, 2.3, 2.6])]
+    poses = [(rotation_from_axis_angle(a * axis), -rotation_from_axis_angle(a * axis) @ C) for a, C in zip(angles, Cs)]
+    R, t = _mean_pose(*poses)
+    np.testing.assert_allclose(camera_center(R, t), np.mean(Cs, 0), atol=1e-12)
+    chordal = np.arctan2(np.mean(np.sin(angles)), np.mean(np.cos(angles)))
+    np.testing.assert_allclose(R, rotation_from_axis_angle(chordal * axis), atol=1e-12)
+    assert abs(chordal - 0.4) < 1e-2
+
+
+def test_fine_mean_takes_coarse_where_the_photometry_is_not_trusted(room_localizer, room_scene):
+    """fine_mean_with_coarse: where Fine's own warp is gated off (here by a PSNR limit no
+    render reaches) and Coarse agrees (an agreement limit it meets), Fine's pose is the mean
+    of Fine's own pose, Base's and Coarse's; off (None), or with a limit it misses, of the
+    first two; where the warp is kept (a PSNR limit every render reaches), of two."""
+    import dataclasses
+
+    from gsplatloc.localize import Localizer
+    from gsplatloc.localize.localizer import _mean_pose
+
+    f = room_scene.queries[2]
+    img = f.load_image()
+    variants = ("coarse", "base", "fine")
+    gated = {"fine_warp_max_sharpness": 0.0, "fine_warp_min_psnr": 99.0, "fine_warp_skip_margin": None,
+             "fine_mean_with_coarse": 1e9}
+    run = {}
+    for key, changes in (("three", gated), ("two", {**gated, "fine_mean_with_coarse": None}),
+                         ("disagree", {**gated, "fine_mean_with_coarse": 0.0}),
+                         ("own", {**gated, "fine_mean_with_base": False}),
+                         ("kept", {**gated, "fine_warp_min_psnr": 0.0})):
+        cfg = dataclasses.replace(room_localizer.config, **changes)
+        run[key] = Localizer(room_localizer.map, device="cpu", config=cfg).localize_variants(img, f.camera.K, variants)
+    assert run["three"]["fine"].diagnostics["fine_warp_kept"] is False
+    assert run["three"]["fine"].diagnostics["fine_mean_of"] == 3
+    assert run["two"]["fine"].diagnostics["fine_mean_of"] == 2
+    offset = run["three"]["fine"].diagnostics["fine_coarse_offset"]
+    assert np.isfinite(offset) and offset > 0
+    assert run["disagree"]["fine"].diagnostics["fine_mean_of"] == 2
+    np.testing.assert_allclose(run["disagree"]["fine"].t, run["two"]["fine"].t, atol=1e-9)
+    assert run["kept"]["fine"].diagnostics["fine_warp_kept"] is True
+    assert run["kept"]["fine"].diagnostics["fine_mean_of"] == 2
+    own, base, coarse = run["own"]["fine"], run["three"]["base"], run["three"]["coarse"]
+    for key, poses in (("three", [own, base, coarse]), ("two", [own, base])):
+        R, t = _mean_pose(*((p.R, p.t) for p in poses))
+        np.testing.assert_allclose(run[key]["fine"].R, R, atol=1e-6)
+        np.testing.assert_allclose(run[key]["fine"].t, t, atol=1e-6)
+    assert not np.allclose(run["three"]["fine"].t, run["two"]["fine"].t, atol=1e-6)
