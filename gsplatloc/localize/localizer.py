@@ -32,7 +32,7 @@ from ..util import resolve_device
 from ..util.config import ConfigError, check_config
 from ..util.constants import REFERENCE_SIDE_PX
 from .matching import match_descriptors, normalize_features
-from .pnp import PnPConfig, PnPResult, solve_pnp
+from .pnp import PnPConfig, PnPResult, reprojection_sigma, solve_pnp
 from .warp import WarpConfig, refine, sharpness_ratio
 
 VARIANTS = ("coarse", "base", "fine")
@@ -197,6 +197,17 @@ class LocalizerConfig:
     # PnP inlier threshold (px at 640, scaled like pnp.max_reproj_error) when Coarse matches
     # landmarks, which are precise enough for a tight one (None: pnp.max_reproj_error)
     landmark_reproj_error: Optional[float] = 4.0
+    # ... widened to this many times the keypoint noise its inliers show (pnp.reprojection_sigma,
+    # px at 640) where that is more, up to pnp.max_reproj_error; None = fixed. Measured noise
+    # sigma at 4 px: tum_fr3_cabinet 1.8-2.3 px (blurred Kinect frames), ngp_fox 0.8-1.7,
+    # strecha_entry-P10 0.65-1.0. Coarse median cm / deg with 3 (README "What changed"): tum
+    # 1.145 / 0.551 -> 1.038 / 0.558 and 0.984 / 0.560 -> 0.906 / 0.493 (two builds; per query
+    # x0.82, x0.78), strecha and ngp_fox unchanged; 3.5 moves one ngp_fox query (0.345 ->
+    # 0.376 cm); Base x0.99, x0.98, Fine x1.03 / x1.04 and x0.95 / x1.03 (translation /
+    # rotation), the demo room unchanged; on the 400-iteration test maps of the room, whose
+    # landmarks are imprecise rather than its keypoints noisy, Coarse worse on 5 of 8 builds.
+    # The same for Fine's PnP (3 sigma): tum Fine per query x1.05, x1.10: not taken
+    landmark_noise_threshold: Optional[float] = 3.0
     # when Coarse fails on the upright query, try it turned by 90/180/270 degrees (XFeat is
     # not rotation invariant; a phone held in portrait); needs verification (verify_ncc)
     roll_search: bool = True
@@ -207,7 +218,8 @@ class LocalizerConfig:
                                      "fine_top_k"),
                      positive=("top_k", "max_side", "verify_scale", "coarse_hypotheses", "fine_scale",
                                "fine_reproj_error", "fine_max_move", "fine_max_rotation_deg", "warp_max_side",
-                               "landmark_reproj_error", "fine_top_k", "fine_landmark_reproj_error"),
+                               "landmark_reproj_error", "fine_top_k", "fine_landmark_reproj_error",
+                               "landmark_noise_threshold"),
                      nonnegative=("fine_iterations", "fine_stop_translation", "fine_stop_rotation_deg", "min_opacity",
                                   "fine_depth_reuse_px",
                                   "fine_warp_skip_margin", "fine_warp_max_sharpness", "fine_mean_with_coarse",
@@ -376,6 +388,16 @@ class Localizer:
             pnp_cfg = cfg.pnp
             res = solve_pnp(p2, p3, K, width, height, pnp_cfg)
             diag["coarse_loose_threshold"] = True
+        if res.success and pnp_cfg is not cfg.pnp and cfg.landmark_noise_threshold is not None:
+            scale = max(width, height) / REFERENCE_SIDE_PX if pnp_cfg.scale_with_image else 1.0
+            diag["coarse_noise_px"] = reprojection_sigma(res, p2, p3, K) / scale
+            thr = min(cfg.landmark_noise_threshold * diag["coarse_noise_px"], cfg.pnp.max_reproj_error)
+            if thr > pnp_cfg.max_reproj_error:  # noisier keypoints than the tight threshold admits
+                wide = dataclasses.replace(pnp_cfg, max_reproj_error=thr)
+                r2 = solve_pnp(p2, p3, K, width, height, wide)
+                if r2.success:
+                    res, pnp_cfg = r2, wide
+                    diag["coarse_reproj_error"] = thr
         timer.add("pnp", t0)
         ncc = None
         verify = image is not None and cfg.verify_ncc is not None

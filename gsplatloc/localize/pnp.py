@@ -70,3 +70,17 @@ def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, width: 
     if n < need or not np.all(np.isfinite(t)):
         return PnPResult(R, t, inliers, n, False, f"too few PnP inliers ({n} of {m} matches, need {need})")
     return PnPResult(R, t, inliers, n, True)
+
+
+def reprojection_sigma(res: PnPResult, points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray) -> float:
+    """The keypoint noise of a successful PnP result, in pixels: the sigma of an isotropic 2D
+    Gaussian whose residual lengths (Rayleigh distributed, median sigma sqrt(2 ln 2)) have
+    the median of the inliers' reprojection errors (points2d [M,2], points3d [M,3], K [3,3]).
+    The inliers are cut at the RANSAC threshold, so for noise near it this is an
+    underestimate. nan without inliers."""
+    if res.R is None or res.num_inliers == 0:
+        return float("nan")
+    X = np.asarray(points3d, np.float64)[res.inliers] @ res.R.T + res.t
+    uv = X[:, :2] / np.maximum(X[:, 2:3], 1e-12) * np.array([K[0, 0], K[1, 1]]) + np.asarray(K)[:2, 2]
+    err = np.linalg.norm(uv - np.asarray(points2d, np.float64)[res.inliers], axis=1)
+    return float(np.median(err) / np.sqrt(2.0 * np.log(2.0)))

@@ -310,3 +310,28 @@ def test_fine_mean_takes_coarse_where_the_photometry_is_not_trusted(room_localiz
         np.testing.assert_allclose(run[key]["fine"].R, R, atol=1e-6)
         np.testing.assert_allclose(run[key]["fine"].t, t, atol=1e-6)
     assert not np.allclose(run["three"]["fine"].t, run["two"]["fine"].t, atol=1e-6)
+
+
+def test_coarse_threshold_widens_with_the_keypoint_noise(room_localizer, room_scene):
+    """landmark_noise_threshold: Coarse re-solves at that many times its inliers' noise
+    sigma where that exceeds the tight landmark threshold (capped at pnp.max_reproj_error);
+    off (None), or with a factor the noise never reaches, the tight threshold stays."""
+    import dataclasses
+
+    from gsplatloc.localize import Localizer
+
+    f = room_scene.queries[0]
+    img = f.load_image()
+    d = {}
+    for key, k in (("wide", 100.0), ("tight", 0.01), ("off", None)):
+        cfg = dataclasses.replace(room_localizer.config, landmark_noise_threshold=k)
+        r = Localizer(room_localizer.map, device="cpu", config=cfg).localize(img, f.camera.K, variant="coarse")
+        assert r.localized
+        d[key] = r
+    sigma = d["wide"].diagnostics["coarse_noise_px"]
+    assert 0 < sigma < room_localizer.config.landmark_reproj_error
+    assert d["wide"].diagnostics["coarse_reproj_error"] == room_localizer.config.pnp.max_reproj_error
+    assert d["wide"].num_inliers > d["tight"].num_inliers
+    assert "coarse_reproj_error" not in d["tight"].diagnostics
+    assert "coarse_noise_px" not in d["off"].diagnostics
+    np.testing.assert_allclose(d["tight"].t, d["off"].t, atol=1e-12)

@@ -35,3 +35,26 @@ def test_pnp_recovers_exact_pose():
     assert dC < 1e-10 and dR < 1e-9, (dC, dR)
     np.testing.assert_allclose(res.R, R, atol=1e-10)
     np.testing.assert_allclose(res.t, t, atol=1e-10)
+
+
+def test_reprojection_sigma_recovers_the_keypoint_noise():
+    """reprojection_sigma: 1000 matches with isotropic Gaussian pixel noise of sigma 0.5 and
+    2 px (and 20 % outliers) give back sigma within 8 % at a threshold of 5 sigma; a
+    threshold of 2 sigma cuts the inliers and underestimates it (documented)."""
+    from gsplatloc.localize.pnp import reprojection_sigma
+
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    rng = np.random.default_rng(1)
+    R = rotation_from_axis_angle([0.05, 0.1, -0.02])
+    t = np.array([0.2, -0.1, 0.4])
+    X = rng.random((1000, 3)) * [4, 3, 2] + [-2, -1.5, 4]
+    Xc = X @ R.T + t
+    clean = (Xc[:, :2] / Xc[:, 2:]) * 500 + [320, 240]
+    for sigma in (0.5, 2.0):
+        x = clean + rng.normal(0, sigma, clean.shape)
+        x[:200] = rng.random((200, 2)) * [640, 480]
+        res = solve_pnp(x, X, K, 640, 480, PnPConfig(max_reproj_error=5 * sigma, scale_with_image=False))
+        assert res.success
+        assert abs(reprojection_sigma(res, x, X, K) / sigma - 1) < 0.08, reprojection_sigma(res, x, X, K)
+        cut = solve_pnp(x, X, K, 640, 480, PnPConfig(max_reproj_error=2 * sigma, scale_with_image=False))
+        assert reprojection_sigma(cut, x, X, K) < 0.95 * sigma  # measured 0.89-0.90 sigma
