@@ -180,7 +180,8 @@ class LocalizerConfig:
     # x0.92 / x0.92, agreeing within 1.5 x0.94 / x0.94, within 1 x0.97 / x0.99; the
     # generated test room's 400-iteration maps, 8 builds, 5 queries: always x1.72 / x1.84
     # (a Coarse 6.8 cm off where the others are 2), within 1.5 or 1 x1.00 / x1.00, within 2
-    # x1.23. Medians tum 1.044 / 0.573 -> 0.869 / 0.548 and 0.855 / 0.518 -> 0.789 / 0.463
+    # x1.23. Medians tum 1.044 / 0.573 -> 0.869 / 0.548 and 0.855 / 0.518 -> 0.789 / 0.488
+    # (before landmark_noise_threshold below)
     fine_mean_with_coarse: Optional[float] = 1.5
     # ... the joint optimum kept only if it raises the photometric loss by at most this
     # fraction (measured: 0.90-1.15 on tum_fr3_cabinet, > 2.0 on a 400-iteration map whose
