@@ -238,3 +238,38 @@ def test_compiled_warp_reaches_the_torch_warps_pose(exact_room):
 def test_warp_backend_is_checked():
     with pytest.raises(Exception, match="backend"):
         WarpConfig(backend="numba")
+
+
+def test_pyramid_levels_are_the_chw_reference():
+    """_pyramid's channels-last query levels (built in float64) hold what the CHW reference
+    computes: 2 x 2 block means of the previous level (odd sizes cropped) and
+    _gradients' central differences, to float64 rounding; the reference pixels are the
+    max_pixels strongest-gradient valid ones (topk's set), in raster order."""
+    g = torch.Generator().manual_seed(3)
+    H, Wd = 123, 161  # odd sizes: the crop on every level
+    q = torch.rand(H, Wd, 3, generator=g)
+    rgb = torch.rand(H, Wd, 3, generator=g)
+    depth = 2.0 + 0.001 * torch.rand(H, Wd, generator=g)
+    alpha = torch.ones(H, Wd)
+    K = torch.tensor([[150.0, 0, 80.5], [0, 150.0, 61.5], [0, 0, 1]])
+    cfg = WarpConfig(max_pixels=2000)
+    levels = W._pyramid(q, rgb, depth, alpha, K, cfg, 3, torch.float64)[::-1]  # fine to coarse
+    ref = q.double().permute(2, 0, 1)[None]
+    for i, level in enumerate(levels):
+        if i > 0:
+            ref = F.avg_pool2d(ref, 2)
+        expect = torch.cat([ref, W._gradients(ref)], dim=1)
+        assert level.query.dtype == torch.float64 and level.query.shape == expect.shape
+        torch.testing.assert_close(level.query, expect, rtol=0, atol=1e-12)
+        assert level.query_hwc.data_ptr() == level.query.data_ptr()  # a view: no copy for the kernel
+    # the finest level's pixels: the 2000 strongest |gradient| sums among the valid ones
+    r = rgb.permute(2, 0, 1)[None]
+    score = W._gradients(r)[0].abs().sum(0)
+    valid = torch.zeros(H, Wd, dtype=torch.bool)
+    valid[1:-1, 1:-1] = True
+    idx = valid.reshape(-1).nonzero()[:, 0]
+    want = idx[score.reshape(-1)[idx].topk(2000).indices].sort().values
+    v = (levels[0].X[:, 1] / levels[0].X[:, 2] * K[1, 1] + K[1, 2] - 0.5).round().long()
+    u = (levels[0].X[:, 0] / levels[0].X[:, 2] * K[0, 0] + K[0, 2] - 0.5).round().long()
+    got = v * Wd + u
+    assert torch.equal(got, want)
