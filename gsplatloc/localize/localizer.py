@@ -32,7 +32,7 @@ from ..util import resolve_device
 from ..util.config import ConfigError, check_config
 from ..util.constants import REFERENCE_SIDE_PX
 from .matching import match_descriptors, normalize_features
-from .pnp import PnPConfig, PnPResult, reprojection_sigma, solve_pnp
+from .pnp import PnPConfig, PnPResult, pixel_scale, reprojection_sigma, solve_pnp
 from .warp import WarpConfig, refine, sharpness_ratio
 
 VARIANTS = ("coarse", "base", "fine")
@@ -390,8 +390,7 @@ class Localizer:
             res = solve_pnp(p2, p3, K, width, height, pnp_cfg)
             diag["coarse_loose_threshold"] = True
         if res.success and pnp_cfg is not cfg.pnp and cfg.landmark_noise_threshold is not None:
-            scale = max(width, height) / REFERENCE_SIDE_PX if pnp_cfg.scale_with_image else 1.0
-            diag["coarse_noise_px"] = reprojection_sigma(res, p2, p3, K) / scale
+            diag["coarse_noise_px"] = reprojection_sigma(res, p2, p3, K) / pixel_scale(pnp_cfg, width, height)
             thr = min(cfg.landmark_noise_threshold * diag["coarse_noise_px"], cfg.pnp.max_reproj_error)
             if thr > pnp_cfg.max_reproj_error:  # noisier keypoints than the tight threshold admits
                 wide = dataclasses.replace(pnp_cfg, max_reproj_error=thr)

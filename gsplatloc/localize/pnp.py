@@ -42,6 +42,11 @@ class PnPResult:
         return self.num_inliers / max(len(self.inliers), 1)
 
 
+def pixel_scale(cfg: PnPConfig, width: int, height: int) -> float:
+    """Pixels of a width x height image per pixel of the thresholds (given at 640 px)."""
+    return max(width, height) / REFERENCE_SIDE_PX if cfg.scale_with_image else 1.0
+
+
 def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, width: int, height: int,
               cfg: Optional[PnPConfig] = None) -> PnPResult:
     """Absolute pose from 2D [M,2] (COLMAP pixel coordinates) - 3D [M,3] matches."""
@@ -55,7 +60,7 @@ def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, width: 
         return PnPResult(None, None, np.zeros(m, bool), 0, False, f"too few matches ({m} < {max(4, cfg.min_inliers)})")
     camera = {"model": "PINHOLE", "width": int(width), "height": int(height),
               "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
-    thr = cfg.max_reproj_error * (max(width, height) / REFERENCE_SIDE_PX if cfg.scale_with_image else 1.0)
+    thr = cfg.max_reproj_error * pixel_scale(cfg, width, height)
     ransac = {"max_reproj_error": float(thr), "max_iterations": int(cfg.max_iterations),
               "min_iterations": int(min(cfg.min_iterations, cfg.max_iterations)),
               "success_prob": float(cfg.success_prob), "seed": int(cfg.seed)}

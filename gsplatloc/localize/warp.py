@@ -105,14 +105,13 @@ def _gradients(img: torch.Tensor) -> torch.Tensor:
 
 
 def _sharpness(grey: torch.Tensor, ok: torch.Tensor) -> float:
-    """Mean squared central-difference gradient (:func:`_gradients`) over the variance of
-    a grey image [H,W] on the pixels ``ok`` [H,W] (bool, none on the image's border): a
-    contrast-free measure of fine structure."""
-    gx = 0.5 * (grey[1:-1, 2:] - grey[1:-1, :-2])
-    gy = 0.5 * (grey[2:, 1:-1] - grey[:-2, 1:-1])
+    """Mean squared central-difference gradient (:func:`_with_gradients_hwc`) over the
+    variance of a grey image [H,W] on the pixels ``ok`` [H,W] (bool, none on the image's
+    border): a contrast-free measure of fine structure."""
+    g = _with_gradients_hwc(grey[..., None])  # [H,W,3]: grey, d/dx, d/dy
     m = ok.to(grey.dtype)
     n = float(m.sum())
-    e = float(((gx * gx + gy * gy) * m[1:-1, 1:-1]).sum()) / n
+    e = float(((g[..., 1] ** 2 + g[..., 2] ** 2) * m).sum()) / n
     mean = float((grey * m).sum()) / n
     var = float(((grey - mean) ** 2 * m).sum()) / max(n - 1.0, 1.0)
     return e / max(var, 1e-12)
@@ -196,12 +195,8 @@ def _select_pixels(rgb: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, 
     valid[:, 0] = valid[:, -1] = False
     idx = valid.reshape(-1).nonzero()[:, 0]
     if idx.numel() > cfg.max_pixels:
-        # the strongest gradients (|d/dx| + |d/dy| of the central differences, summed over
-        # channels; the border is invalid above), kept in raster order
-        r = rgb[0]
-        g = torch.zeros_like(d)
-        g[1:-1, 1:-1] = 0.5 * ((r[:, 1:-1, 2:] - r[:, 1:-1, :-2]).abs().sum(0)
-                               + (r[:, 2:, 1:-1] - r[:, :-2, 1:-1]).abs().sum(0))
+        # the strongest gradients (|d/dx| + |d/dy| summed over channels), kept in raster order
+        g = _gradients(rgb)[0].abs().sum(0)  # [H,W]
         idx = idx[_top_indices(g.reshape(-1)[idx], cfg.max_pixels)]
     v = torch.div(idx, W, rounding_mode="floor")
     u = idx % W
