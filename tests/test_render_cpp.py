@@ -13,6 +13,7 @@ cores the first time on a machine).
 from __future__ import annotations
 
 import importlib
+import math
 import os
 import shutil
 import subprocess
@@ -300,6 +301,33 @@ def test_edge_cases_match_torch(built, name):
     a = _render(scene, "torch", feature_pixels=pix)
     b = _render(scene, "cpp", feature_pixels=pix)
     _assert_same_outputs(a, b, 1e-10)
+
+
+def test_a_gaussian_stays_out_of_tiles_that_do_not_list_it(built):
+    """The forward gathers 2x2 tiles at once; a Gaussian whose 3-sigma rectangle lists it
+    only in tile 0 while its {alpha >= 1/255} ellipse (3.33 sigma at opacity 0.99) reaches
+    the first pixel column of tile 1 must not show there (the tile rule of the torch
+    backend), with D = 64 (the specialised kernel) and float32."""
+    f, z, sigma, mx, my = 100.0, 2.0, 2.87, 7.0, 8.0  # sigma: px before the 0.3 px^2 dilation
+    K = torch.tensor([[f, 0.0, 16.0], [0.0, f, 16.0], [0.0, 0.0, 1.0]])
+    scene = dict(means=torch.tensor([[(mx - 16.0) / f * z, (my - 16.0) / f * z, z]]),
+                 quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]]),
+                 scales=torch.full((1, 3), sigma * z / f), opacities=torch.tensor([0.99]),
+                 colors=torch.tensor([[0.2, 0.7, 0.4]]), viewmat=torch.eye(4), K=K,
+                 width=32, height=32, features=torch.randn(1, 64, generator=torch.Generator().manual_seed(0)),
+                 background=torch.zeros(3))
+    a = _render(scene, "torch")
+    b = _render(scene, "cpp")
+    _assert_same_outputs(a, b, 1e-6)
+    assert float(b.alpha[:16, :16].max()) > 0.9  # the Gaussian renders in its tile
+    # its rectangle [mx - 9, mx + 9] ends at the tile boundary x = 16 ...
+    assert int(b.radii[0]) == 9
+    # ... but its alpha at the pixel centre (16.5, 8.5) is above 1/255
+    ca, cb, cc = project_gaussians(scene["means"], scene["quats"], scene["scales"], scene["viewmat"],
+                                   K, 32, 32).conics[0].tolist()
+    dx, dy = 16.5 - mx, 8.5 - my
+    assert 0.99 * math.exp(-0.5 * (ca * dx * dx + 2 * cb * dx * dy + cc * dy * dy)) > 1.2 / 255
+    assert not b.alpha[:, 16:].any() and not b.features[:, 16:].any()
 
 
 # --------------------------------------------------------------------------- gradients

@@ -28,6 +28,7 @@
 #endif
 
 #include <algorithm>
+#include <climits>
 #include <cmath>
 #include <cstdint>
 #include <cstdlib>
@@ -170,23 +171,70 @@ std::pair<torch::Tensor, torch::Tensor> bin(const Packed<S>* p, int64_t m, const
 // The tile's Gaussians gathered, and per sub-block the local indices that can reach it.
 // Their base channels and features are copied into contiguous tile-local rows (`vals`,
 // [n, NB + D]): the compositing loops read them once per sub-block, and scattered rows
-// of the [N, D] input would miss the caches each time.
+// of the [N, D] input would miss the caches each time. The forward gathers a block of
+// SPAN x SPAN tiles at once (build_block): a Gaussian listed in several of its tiles is
+// copied once (fewer scattered reads), and enters the lists of a tile's sub-blocks only
+// where that tile listed it, so that every pixel sees the Gaussians of its own tile's
+// list, in its order: the outputs of a per-tile pass, bit for bit.
+constexpr int SPAN = 2;
+
 template <typename S>
 struct TileLists {
   std::vector<Packed<S>> g;
   std::vector<const S*> base, feat;
   std::vector<S> vals;
-  std::vector<int> sub[NSB];
+  std::vector<int> sub[SPAN * SPAN * NSB];  // sub-block (sy, sx) of the block: sy * ns + sx
+  std::vector<int32_t> uniq;                // build_block: the block's ranks, ascending
+  std::vector<uint8_t> tiles;               //   and the bit mask of the tiles listing each
+  int ns = TILE / SB;                       // sub-blocks per side of the tile or block
 
+  // One tile (tx, ty): its list rk[0, n) (ranks, ascending), sub-blocks sy * 4 + sx.
   void build(const Packed<S>* p, const int32_t* rk, int n, const int64_t* order,
              const S* base_vals, const S* feat_vals, int D, int tx, int ty) {
+    fill(p, rk, nullptr, n, order, base_vals, feat_vals, D, tx * TILE, ty * TILE, 1);
+  }
+
+  // The block of SPAN x SPAN tiles whose first tile is (tx0, ty0): the union of their
+  // lists (tile b = (ty - ty0) * SPAN + (tx - tx0), list lists[b][0, lens[b]), ascending).
+  void build_block(const Packed<S>* p, const int32_t* const lists[SPAN * SPAN],
+                   const int lens[SPAN * SPAN], const int64_t* order, const S* base_vals,
+                   const S* feat_vals, int D, int tx0, int ty0) {
+    constexpr int NT = SPAN * SPAN;
+    int total = 0;
+    for (int b = 0; b < NT; ++b) total += lens[b];
+    uniq.resize(total);
+    tiles.resize(total);
+    int pos[NT] = {}, n = 0;
+    for (;;) {  // merge of the sorted lists, equal ranks once with the bits of their tiles
+      int32_t r = INT32_MAX;
+      for (int b = 0; b < NT; ++b)
+        if (pos[b] < lens[b]) r = std::min(r, lists[b][pos[b]]);
+      if (r == INT32_MAX) break;
+      uint8_t bits = 0;
+      for (int b = 0; b < NT; ++b)
+        if (pos[b] < lens[b] && lists[b][pos[b]] == r) {
+          bits |= uint8_t(1u << b);
+          ++pos[b];
+        }
+      uniq[n] = r;
+      tiles[n++] = bits;
+    }
+    fill(p, uniq.data(), tiles.data(), n, order, base_vals, feat_vals, D, tx0 * TILE,
+         ty0 * TILE, SPAN);
+  }
+
+ private:
+  void fill(const Packed<S>* p, const int32_t* rk, const uint8_t* bits, int n,
+            const int64_t* order, const S* base_vals, const S* feat_vals, int D, int x0,
+            int y0, int span) {
     g.resize(n);
     base.resize(n);
     feat.resize(n);
     const int row = NB + D;
     vals.resize(size_t(n) * row);
-    for (auto& s : sub) s.clear();
-    constexpr int ns = TILE / SB;
+    ns = span * (TILE / SB);
+    for (int i = 0; i < ns * ns; ++i) sub[i].clear();
+    constexpr int tsb = TILE / SB;  // sub-blocks per tile side
     constexpr int AHEAD = 8;  // the ranks are scattered: prefetch their rows
     for (int l = 0; l < std::min(n, 2 * AHEAD); ++l) __builtin_prefetch(&order[rk[l]]);
     for (int l = 0; l < n; ++l) {
@@ -206,11 +254,17 @@ struct TileLists {
       std::copy(feat_vals + int64_t(D) * gi, feat_vals + int64_t(D) * (gi + 1), v + NB);
       base[l] = v;
       feat[l] = D > 0 ? v + NB : nullptr;
-      int sx0, sx1, sy0, sy1;  // sub-blocks meeting the culling box (tile-relative)
-      cells_meeting(double(e.mx) - tx * TILE, e.ex, SB, ns, sx0, sx1);
-      cells_meeting(double(e.my) - ty * TILE, e.ey, SB, ns, sy0, sy1);
+      int sx0, sx1, sy0, sy1;  // sub-blocks meeting the culling box (block-relative)
+      cells_meeting(double(e.mx) - x0, e.ex, SB, ns, sx0, sx1);
+      cells_meeting(double(e.my) - y0, e.ey, SB, ns, sy0, sy1);
+      if (!bits) {
+        for (int sy = sy0; sy < sy1; ++sy)
+          for (int sx = sx0; sx < sx1; ++sx) sub[sy * ns + sx].push_back(l);
+        continue;
+      }
       for (int sy = sy0; sy < sy1; ++sy)
-        for (int sx = sx0; sx < sx1; ++sx) sub[sy * ns + sx].push_back(l);
+        for (int sx = sx0; sx < sx1; ++sx)
+          if ((bits[l] >> ((sy / tsb) * span + sx / tsb)) & 1) sub[sy * ns + sx].push_back(l);
     }
   }
 };
@@ -483,42 +537,71 @@ void features_sparse(const TileLists<S>& tl, const Rows<S>& rw, uint32_t fmask, 
   }
 }
 
-// float, D = 64: the same sums per group of 4 lanes (one pixel row of the sub-block)
-// in vector registers ([4 lanes, FCH] per pass over the rows: all 64 with AVX-512's 32
-// registers, 16 at a time with AVX2's 16 half-width ones, where more would spill),
-// updated densely by every row that reaches the group (w = 0 adds an exact 0: the sums
-// are those of features_sparse), stored straight into the output rows dst[p] (null: no
-// feature row).
-#if defined(__AVX512F__)
-constexpr int FCH = 64;
-#else
-constexpr int FCH = 16;
-#endif
+// float, D = 64: the same sums per group of 4 lanes (one pixel row of the sub-block) in
+// vector registers, updated densely by every row that reaches the group (w = 0 adds an
+// exact 0: the sums are those of features_sparse). Per group the rows that reach it are
+// first gathered (feature pointer, the group's 4 weights) so that the register loops run
+// without a test per row; then per chunk of channels [4 lanes, V vectors] accumulate in
+// registers (AVX-512: all 64 channels in 4 x 4 of its 32 registers; AVX2: chunks of 24, 24
+// and 16, 4 x 3 accumulators, the 3 feature vectors and a broadcast in its 16) and are
+// stored straight into the output rows dst[p] (null: no feature row).
+template <int V>
+inline void features_chunk(const float* const* fp, const float* wc, int m, int c0,
+                           float* const dst[4]) {
+  vfN acc[4][V] = {};
+  for (int i = 0; i < m; ++i) {
+    const float* f = fp[i] + c0;
+    vfN fv[V];
+    for (int k = 0; k < V; ++k) fv[k] = loadN(f + VL * k);
+    const float* w = wc + 4 * i;
+    for (int j = 0; j < 4; ++j) {
+      const float wj = w[j];
+      for (int k = 0; k < V; ++k) acc[j][k] += wj * fv[k];
+    }
+  }
+  for (int j = 0; j < 4; ++j)
+    if (float* o = dst[j])
+      for (int k = 0; k < V; ++k) storeN(o + c0 + VL * k, acc[j][k]);
+}
 
 inline void features_f64(const TileLists<float>& tl, const Rows<float>& rw, uint32_t fmask,
-                         float* const dst[SBP]) {
-  constexpr int D = 64, V = FCH / VL;
-  for (int q = 0; q < SBP / 4; ++q) {
-    if (!((fmask >> (4 * q)) & 15)) continue;
-    for (int c0 = 0; c0 < D; c0 += FCH) {
-      vfN acc[4][V] = {};
-      for (int r = 0; r < rw.n; ++r) {
-        if (!((rw.mask[r] >> (4 * q)) & 15)) continue;
-        const float* f = tl.feat[rw.idx[r]] + c0;
-        const float* w = rw.w_row(r) + 4 * q;
-        vfN fv[V];
-        for (int k = 0; k < V; ++k) fv[k] = loadN(f + VL * k);
-        for (int j = 0; j < 4; ++j) {
-          const float wj = w[j];
-          for (int k = 0; k < V; ++k) acc[j][k] += wj * fv[k];
-        }
-      }
-      for (int j = 0; j < 4; ++j) {
-        float* o = dst[4 * q + j];
-        if (o)
-          for (int k = 0; k < V; ++k) storeN(o + c0 + VL * k, acc[j][k]);
-      }
+                         float* const dst[SBP], std::vector<const float*>& fp,
+                         std::vector<float>& wc) {
+  constexpr int NQ = SBP / 4;
+  if (int(fp.size()) < NQ * rw.n) {
+    fp.resize(size_t(NQ) * rw.n);
+    wc.resize(size_t(4 * NQ) * rw.n);
+  }
+  // one pass over the rows, branch-free: every row is written to each group's list and
+  // kept (its count advanced) where it reaches the group
+  int m[NQ] = {};
+  const float** fq[NQ];
+  float* wq[NQ];
+  for (int q = 0; q < NQ; ++q) {
+    fq[q] = fp.data() + size_t(q) * rw.n;
+    wq[q] = wc.data() + size_t(4 * q) * rw.n;
+  }
+  for (int r = 0; r < rw.n; ++r) {
+    const float* f = tl.feat[rw.idx[r]];
+    const float* w = rw.w_row(r);
+    const uint32_t mk = rw.mask[r];
+    for (int q = 0; q < NQ; ++q) {
+      fq[q][m[q]] = f;
+      std::memcpy(wq[q] + 4 * m[q], w + 4 * q, 4 * sizeof(float));
+      m[q] += ((mk >> (4 * q)) & 15) != 0;
     }
+  }
+  for (int q = 0; q < NQ; ++q) {
+    if (!((fmask >> (4 * q)) & 15)) continue;
+    float* const* d = dst + 4 * q;
+#if defined(__AVX512F__)
+    features_chunk<4>(fq[q], wq[q], m[q], 0, d);
+#else
+    static_assert(VL == 8, "the chunks below are 8-float vectors");
+    features_chunk<3>(fq[q], wq[q], m[q], 0, d);
+    features_chunk<3>(fq[q], wq[q], m[q], 24, d);
+    features_chunk<2>(fq[q], wq[q], m[q], 48, d);
+#endif
   }
 }
 
@@ -527,7 +610,7 @@ inline void features_f64(const TileLists<float>& tl, const Rows<float>& rw, uint
 // contributing lanes only (front to back per pixel: the sums of the torch backend).
 template <typename S, int DC>
 void forward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>& ln,
-                       const FwdArgs<S>& a, S* facc) {
+                       const FwdArgs<S>& a, S* facc, std::vector<const S*>& fp, std::vector<S>& wc) {
   const int D = DC > 0 ? DC : a.D;
   S acc[NB][SBP] = {};
   for (int r = 0; r < rw.n; ++r) {
@@ -554,7 +637,7 @@ void forward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>
   if constexpr (std::is_same<S, float>::value && DC == 64) {
     float* dst[SBP];
     for (int p = 0; p < SBP; ++p) dst[p] = (fmask >> p) & 1 ? a.feat_out + row[p] * D : nullptr;
-    features_f64(tl, rw, fmask, dst);
+    features_f64(tl, rw, fmask, dst, fp, wc);
     return;
   }
   features_sparse(tl, rw, fmask, D, facc);
@@ -578,21 +661,36 @@ inline void for_sub_blocks(int t, const Grid& gr, F&& fn) {
 template <typename S, int DC>
 void forward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ranks,
                    const Grid& gr, const FwdArgs<S>& a) {
+  // blocks of SPAN x SPAN tiles (TileLists::build_block)
+  const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
+  const int nsb = SPAN * (TILE / SB);
 #pragma omp parallel
   {
     TileLists<S> tl;
     Rows<S> rw;
     std::vector<S> facc(size_t(SBP) * std::max(a.D, 1));
+    std::vector<const S*> fp;  // features_f64's gathered rows
+    std::vector<S> wc;
 #pragma omp for schedule(dynamic, 1)
-    for (int t = 0; t < gr.tiles(); ++t) {
-      const int n = offsets[t + 1] - offsets[t];
-      tl.build(p, ranks + offsets[t], n, a.order, a.base_vals, a.feat_vals, a.D,
-               t % gr.tiles_x, t / gr.tiles_x);
-      for_sub_blocks(t, gr, [&](int s, int x0, int y0) {
+    for (int blk = 0; blk < bx * by; ++blk) {
+      const int tx0 = (blk % bx) * SPAN, ty0 = (blk / bx) * SPAN;
+      const int32_t* lists[SPAN * SPAN];
+      int lens[SPAN * SPAN];
+      for (int b = 0; b < SPAN * SPAN; ++b) {
+        const int tx = tx0 + b % SPAN, ty = ty0 + b / SPAN;
+        const bool in = tx < gr.tiles_x && ty < gr.tiles_y;
+        const int t = ty * gr.tiles_x + tx;
+        lists[b] = in ? ranks + offsets[t] : ranks;
+        lens[b] = in ? offsets[t + 1] - offsets[t] : 0;
+      }
+      tl.build_block(p, lists, lens, a.order, a.base_vals, a.feat_vals, a.D, tx0, ty0);
+      for (int s = 0; s < nsb * nsb; ++s) {
+        const int x0 = tx0 * TILE + (s % nsb) * SB, y0 = ty0 * TILE + (s / nsb) * SB;
+        if (x0 >= gr.width || y0 >= gr.height) continue;
         const Lanes<S> ln(x0, y0, gr);
         sub_block_rows(tl, tl.sub[s], ln, rw);
-        forward_sub_block<S, DC>(tl, rw, ln, a, facc.data());
-      });
+        forward_sub_block<S, DC>(tl, rw, ln, a, facc.data(), fp, wc);
+      }
     }
   }
 }
