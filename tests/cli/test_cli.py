@@ -225,8 +225,8 @@ def test_ctrl_c_in_localize_exits_130_without_a_poses_file(room_map, room_scene,
 
 
 def test_build_map_training_flags_reach_the_config():
-    """--exposure / --no-exposure, --opacity-reg, --opaque-weight and --opaque-threshold set the TrainConfig fields; without
-    them the defaults stand."""
+    """--exposure / --no-exposure, --opacity-reg, --opaque-weight, --opaque-threshold and --max-gaussians set the
+    TrainConfig fields; without them the defaults stand."""
     from gsplatloc.cli import build_parser
     from gsplatloc.cli.commands import _train_config
     from gsplatloc.mapping import TrainConfig
@@ -242,3 +242,7 @@ def test_build_map_training_flags_reach_the_config():
     assert _train_config(parse("--opaque-weight", "0.3")).opaque_weight == 0.3
     assert default.opaque_threshold == TrainConfig().opaque_threshold
     assert _train_config(parse("--opaque-threshold", "0.95")).opaque_threshold == 0.95
+    assert default.max_gaussians == TrainConfig().max_gaussians
+    assert _train_config(parse("--max-gaussians", "120000")).max_gaussians == 120_000
+    with pytest.raises(SystemExit):
+        parse("--max-gaussians", "0")
