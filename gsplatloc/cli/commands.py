@@ -23,7 +23,7 @@ def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
         overrides["max_side"] = args.render_side
     # flags named as their TrainConfig field; None = not given (0 and False are values)
     for name in ("depth_weight", "sparse_depth_weight", "opacity_reg", "opaque_weight", "opaque_threshold",
-                 "exposure", "max_gaussians"):
+                 "exposure", "max_gaussians", "flat_weight"):
         if getattr(args, name, None) is not None:
             overrides[name] = getattr(args, name)
     overrides["seed"] = getattr(args, "seed", 0)

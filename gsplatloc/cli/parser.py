@@ -63,6 +63,8 @@ def _add_build_map(sub) -> None:
                    help="resize images so the longer side is at most PX (default 640)")
     p.add_argument("--render-side", type=_positive_int, default=None,
                    help="training render resolution, longer side (default 640, at most --max-side)")
+    p.add_argument("--flat-weight", type=float, default=None,
+                   help="weight of a loss on each Gaussian's smallest-to-largest scale ratio (flat Gaussians; 0 = off)")
     p.add_argument("--max-gaussians", type=_positive_int, default=None,
                    help="Gaussian budget of the densification (CPU default 80000; GPU 1000000)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")

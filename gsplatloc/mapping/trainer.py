@@ -104,6 +104,10 @@ class TrainConfig:
     # but on the six dev-scene builds (three scenes x seeds 0, 1) against 1.0, medians
     # Coarse x1.15, Base x0.95, Fine x1.09 (rotation x1.11): 1.0 stays the default
     opaque_threshold: float = 1.0
+    # flat Gaussians: this weight times the mean ratio of each Gaussian's smallest scale to
+    # its largest, the largest held fixed in the gradient (discs on the surface rather than
+    # blobs around it; 0 = off)
+    flat_weight: float = 0.0
     init_opacity: float = 0.1
     max_init_points: int = 100_000
     max_gaussians: int = 80_000  # CPU budget; the CUDA defaults allow 1M
@@ -137,7 +141,7 @@ class TrainConfig:
                                "max_gaussians", "lr_means", "lr_quats", "lr_scales", "lr_opacity", "lr_sh",
                                "lr_features", "feature_fraction", "lr_exposure"),
                      nonnegative=("feature_weight", "depth_weight", "lr_means_final", "checkpoint_every",
-                                  "sparse_depth_weight", "opacity_reg", "opaque_weight"),
+                                  "sparse_depth_weight", "opacity_reg", "opaque_weight", "flat_weight"),
                      unit=("lambda_dssim", "feature_fraction", "init_opacity", "opaque_threshold"))
         if not 0 <= self.sh_degree <= 3:
             raise ConfigError(f"TrainConfig.sh_degree = {self.sh_degree}: must be 0..3")
@@ -398,6 +402,10 @@ class Trainer:
             loss = loss + cfg.opacity_reg * torch.sigmoid(self.params["opacity_logits"]).mean()
         if cfg.opaque_weight > 0:
             loss = loss + cfg.opaque_weight * (cfg.opaque_threshold - out.alpha).clamp_min(0).mean()
+        if cfg.flat_weight > 0:
+            ls = self.params["log_scales"]
+            # the largest scale detached: the term shrinks the smallest axis, it never grows a disc
+            loss = loss + cfg.flat_weight * (ls.min(dim=1).values - ls.max(dim=1).values.detach()).exp().mean()
         if cfg.depth_weight > 0 and view.depth is not None:
             valid = (view.depth > 0) & (out.alpha.detach() > 0.5)
             if valid.any():
@@ -630,6 +638,7 @@ def _training_meta(cfg: TrainConfig, scene: Scene, extent: float, t_feat: float,
         "feature_loss": cfg.feature_loss, "feature_init": cfg.feature_init, "sh_degree": cfg.sh_degree,
         "depth_weight": cfg.depth_weight, "sparse_depth_weight": cfg.sparse_depth_weight, "exposure": cfg.exposure,
         "opacity_reg": cfg.opacity_reg, "opaque_weight": cfg.opaque_weight, "opaque_threshold": cfg.opaque_threshold,
+        "flat_weight": cfg.flat_weight,
         "seed": cfg.seed, "device": cfg.device,
         "num_mapping_frames": len(scene.mapping), "extent": extent,
         "time_s": {"xfeat": round(t_feat, 2), "train": round(t_train, 2)},

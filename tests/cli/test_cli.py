@@ -225,7 +225,7 @@ def test_ctrl_c_in_localize_exits_130_without_a_poses_file(room_map, room_scene,
 
 
 def test_build_map_training_flags_reach_the_config():
-    """--exposure / --no-exposure, --opacity-reg, --opaque-weight, --opaque-threshold and --max-gaussians set the
+    """--exposure / --no-exposure, --opacity-reg, --opaque-weight, --opaque-threshold, --flat-weight and --max-gaussians set the
     TrainConfig fields; without them the defaults stand."""
     from gsplatloc.cli import build_parser
     from gsplatloc.cli.commands import _train_config
@@ -244,5 +244,7 @@ def test_build_map_training_flags_reach_the_config():
     assert _train_config(parse("--opaque-threshold", "0.95")).opaque_threshold == 0.95
     assert default.max_gaussians == TrainConfig().max_gaussians
     assert _train_config(parse("--max-gaussians", "120000")).max_gaussians == 120_000
+    assert default.flat_weight == TrainConfig().flat_weight
+    assert _train_config(parse("--flat-weight", "0.1")).flat_weight == 0.1
     with pytest.raises(SystemExit):
         parse("--max-gaussians", "0")
