@@ -6,7 +6,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..geometry import quat_to_rotmat
+from ..geometry import project, quat_to_rotmat
 from ..util.config import check_config
 from ..util.constants import REFERENCE_SIDE_PX
 
@@ -85,7 +85,6 @@ def reprojection_sigma(res: PnPResult, points2d: np.ndarray, points3d: np.ndarra
     underestimate. nan without inliers."""
     if res.R is None or res.num_inliers == 0:
         return float("nan")
-    X = np.asarray(points3d, np.float64)[res.inliers] @ res.R.T + res.t
-    uv = X[:, :2] / np.maximum(X[:, 2:3], 1e-12) * np.array([K[0, 0], K[1, 1]]) + np.asarray(K)[:2, 2]
+    uv, _ = project(np.asarray(points3d, np.float64)[res.inliers], res.R, res.t, K)  # inliers: in front
     err = np.linalg.norm(uv - np.asarray(points2d, np.float64)[res.inliers], axis=1)
     return float(np.median(err) / np.sqrt(2.0 * np.log(2.0)))

@@ -257,14 +257,10 @@ struct TileLists {
       int sx0, sx1, sy0, sy1;  // sub-blocks meeting the culling box (block-relative)
       cells_meeting(double(e.mx) - x0, e.ex, SB, ns, sx0, sx1);
       cells_meeting(double(e.my) - y0, e.ey, SB, ns, sy0, sy1);
-      if (!bits) {
-        for (int sy = sy0; sy < sy1; ++sy)
-          for (int sx = sx0; sx < sx1; ++sx) sub[sy * ns + sx].push_back(l);
-        continue;
-      }
+      const unsigned listed = bits ? bits[l] : 1u;  // the tiles (of the block) listing it
       for (int sy = sy0; sy < sy1; ++sy)
         for (int sx = sx0; sx < sx1; ++sx)
-          if ((bits[l] >> ((sy / tsb) * span + sx / tsb)) & 1) sub[sy * ns + sx].push_back(l);
+          if ((listed >> ((sy / tsb) * span + sx / tsb)) & 1) sub[sy * ns + sx].push_back(l);
     }
   }
 };
@@ -647,13 +643,14 @@ void forward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>
   }
 }
 
-// Calls fn(sub-block index, x0, y0) for the sub-blocks of tile t inside the image.
+// Calls fn(sub-block index, x0, y0) for the sub-blocks inside the image of the span x span
+// tiles whose first tile is (tx0, ty0).
 template <typename F>
-inline void for_sub_blocks(int t, const Grid& gr, F&& fn) {
-  const int tx = t % gr.tiles_x, ty = t / gr.tiles_x;
-  for (int s = 0; s < NSB; ++s) {
-    const int x0 = tx * TILE + (s % (TILE / SB)) * SB;
-    const int y0 = ty * TILE + (s / (TILE / SB)) * SB;
+inline void for_sub_blocks(int tx0, int ty0, int span, const Grid& gr, F&& fn) {
+  const int ns = span * (TILE / SB);  // sub-blocks per side, indexed as TileLists::sub
+  for (int s = 0; s < ns * ns; ++s) {
+    const int x0 = tx0 * TILE + (s % ns) * SB;
+    const int y0 = ty0 * TILE + (s / ns) * SB;
     if (x0 < gr.width && y0 < gr.height) fn(s, x0, y0);
   }
 }
@@ -663,7 +660,6 @@ void forward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ra
                    const Grid& gr, const FwdArgs<S>& a) {
   // blocks of SPAN x SPAN tiles (TileLists::build_block)
   const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
-  const int nsb = SPAN * (TILE / SB);
 #pragma omp parallel
   {
     TileLists<S> tl;
@@ -684,13 +680,11 @@ void forward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ra
         lens[b] = in ? offsets[t + 1] - offsets[t] : 0;
       }
       tl.build_block(p, lists, lens, a.order, a.base_vals, a.feat_vals, a.D, tx0, ty0);
-      for (int s = 0; s < nsb * nsb; ++s) {
-        const int x0 = tx0 * TILE + (s % nsb) * SB, y0 = ty0 * TILE + (s / nsb) * SB;
-        if (x0 >= gr.width || y0 >= gr.height) continue;
+      for_sub_blocks(tx0, ty0, SPAN, gr, [&](int s, int x0, int y0) {
         const Lanes<S> ln(x0, y0, gr);
         sub_block_rows(tl, tl.sub[s], ln, rw);
         forward_sub_block<S, DC>(tl, rw, ln, a, facc.data(), fp, wc);
-      }
+      });
     }
   }
 }
@@ -1086,7 +1080,7 @@ int backward_tiles(const Packed<S>* p, int64_t m, const int32_t* offsets, const 
       tl.build(p, rk, n, a.order, a.base_vals, a.feat_vals, D, t % gr.tiles_x,
                t / gr.tiles_x);
       local.assign(int64_t(n) * a.stride, S(0));
-      for_sub_blocks(t, gr, [&](int s, int x0, int y0) {
+      for_sub_blocks(t % gr.tiles_x, t / gr.tiles_x, 1, gr, [&](int s, int x0, int y0) {
         const Lanes<S> ln(x0, y0, gr);
         sub_block_rows(tl, tl.sub[s], ln, rw);
         if (rw.n == 0) return;
