@@ -17,7 +17,8 @@ JSON line; per-query rows go to WORK/error_budget.json. For every query:
   (the basin of the warp);
 - ``depth_rel_error``: median |rendered depth - depth of the scene's points| / depth
   over the scene's 3D points (SfM / depth points) visible in the query at the
-  ground-truth pose (alpha > 0.5);
+  ground-truth pose (alpha > 0.5); ``depth_signed_error``: the median of the signed
+  (rendered - points) / depth (negative: the map's surfaces lie in front of the points);
 - ``coarse_inliers_within_1px`` / ``_3px``: the share of Coarse's PnP inliers whose
   map point projects, at the ground-truth pose, within 1 (3) px of its keypoint at
   640 px (the precision of what Coarse matches against).
@@ -72,10 +73,11 @@ def coarse_precision(loc: Localizer, img: np.ndarray, frame) -> dict:
     return out
 
 
-def depth_error(loc: Localizer, scene, frame) -> float | None:
-    """Median relative error of the rendered depth at the scene's points seen by ``frame``."""
+def depth_error(loc: Localizer, scene, frame) -> tuple[float | None, float | None]:
+    """Median absolute and median signed relative error of the rendered depth at the
+    scene's points seen by ``frame`` (None, None where fewer than 10 are seen)."""
     if scene.points is None or len(scene.points) == 0:
-        return None
+        return None, None
     cam = frame.camera.with_max_side(loc.config.max_side)
     out = loc._render(frame.R, frame.t, cam.K, cam.width, cam.height, features=False)
     Xc = scene.points @ frame.R.T + frame.t
@@ -89,8 +91,9 @@ def depth_error(loc: Localizer, scene, frame) -> float | None:
     # only the surface the render shows: points much farther than the render are occluded
     vis = (a > 0.5) & (d > 0) & (zz < 1.5 * d)
     if vis.sum() < 10:
-        return None
-    return float(np.median(np.abs(d[vis] - zz[vis]) / zz[vis]))
+        return None, None
+    rel = (d[vis] - zz[vis]) / zz[vis]
+    return float(np.median(np.abs(rel))), float(np.median(rel))
 
 
 def refine_from(loc: Localizer, img, frame, R, t, variant: str) -> tuple[float, float]:
@@ -146,7 +149,7 @@ def main(argv=None) -> int:
         row["fine_from_gt"] = refine_from(loc, img, f, f.R, f.t, "fine")
         row["base_from_perturbed"] = refine_from(loc, img, f, *perturbed(f, args.perturb_cm, args.perturb_deg, rng),
                                                  "base")
-        row["depth_rel_error"] = depth_error(loc, scene, f)
+        row["depth_rel_error"], row["depth_signed_error"] = depth_error(loc, scene, f)
         rows.append(row)
     line = {"scene": scene.name, "map": str(map_dir), "num_gaussians": len(gm),
             "num_landmarks": len(gm.landmarks) if gm.landmarks is not None else 0, "build_s": build_s,
@@ -164,6 +167,7 @@ def main(argv=None) -> int:
     for k in ("base_from_gt", "fine_from_gt", "base_from_perturbed"):
         line[k] = {"median_cm": _med([r[k][0] for r in rows]), "median_deg": _med([r[k][1] for r in rows])}
     line["depth_rel_error"] = _med([r["depth_rel_error"] for r in rows])
+    line["depth_signed_error"] = _med([r["depth_signed_error"] for r in rows])
     write_json({"summary": line, "queries": rows}, work / "error_budget.json")
     print(json.dumps(line))
     return 0

@@ -52,7 +52,10 @@ def test_base_and_fine_refine_coarse(room_report):
     # compiled backward, Fine's radii (24, 12, 4)): Base 0.49-2.19 cm / 0.109-0.492 deg,
     # Fine 0.51-1.55 / 0.083-0.289, Base / Coarse at most 0.37, Fine / Coarse 0.26; with
     # the compiled SSIM (another float rounding in training): Base 0.67-1.44 / 0.090-0.315,
-    # Fine 0.65-2.46 / 0.098-0.352, Base / Coarse 0.37, Fine / Coarse 0.38
+    # Fine 0.65-2.46 / 0.098-0.352, Base / Coarse 0.37, Fine / Coarse 0.38; with
+    # sparse_depth_weight 0.5 (the default since): Coarse 1.64-2.21, Base 0.84-1.29 /
+    # 0.137-0.240, Fine 0.62-1.28 / 0.101-0.237, Base / Coarse 0.38-0.64, Fine / Coarse
+    # 0.28-0.65, 2 cm / 2 deg recall 5-6 of 6
     assert b < 3.0 and f < 3.0, (b, f)
     assert v["base"]["median_rotation_deg"] < 0.6 and v["fine"]["median_rotation_deg"] < 0.45
     # 2 cm / 2 deg recall: 4-6 of 6 on most builds, 3 of 6 on the worst of eight builds that
@@ -111,7 +114,8 @@ def test_prior_is_refined_back_to_the_truth(room_localizer, room_scene):
     """8 cm / 2.5 deg off. Over six builds of the test map (seeds 0-5, compiled SSIM;
     benchmarks/trained_map_margins.py "prior"): per query 0.25-3.44 cm / 0.057-0.66 deg,
     medians 0.55-1.22 cm / 0.081-0.285 deg (the limit of 0.4x the start, 3.2 cm, was set on
-    one build, 2.75 cm; seed 0 now ends one query at 3.44). Each query must end well inside
+    one build, 2.75 cm; seed 0 now ends one query at 3.44; with sparse_depth_weight 0.5:
+    per query 0.50-1.94 cm / 0.057-0.377 deg, medians 0.85-1.28 / 0.132-0.215). Each query must end well inside
     its start (< 0.5x: 4 cm / 1.25 deg), the median near the truth."""
     errors = []
     for e0, e1 in prior_refinements(room_localizer, room_scene):

@@ -104,7 +104,9 @@ def test_coarse_with_landmarks_recovers_the_poses(room_map, room_scene, landmark
     # measured over six builds of this short map (benchmarks/trained_map_margins.py, seeds
     # 0-5): landmarks 4.2-7.4 cm / 0.74-1.46 deg, Gaussians 5.5-8.8 cm, landmarks /
     # Gaussians 0.49-1.18; with the compiled SSIM (another float rounding in training)
-    # landmarks 3.8-9.0 cm / 0.55-1.92 deg, Gaussians 5.9-9.7 cm, ratio 0.39-1.53. On this
+    # landmarks 3.8-9.0 cm / 0.55-1.92 deg, Gaussians 5.9-9.7 cm, ratio 0.39-1.53; with
+    # sparse_depth_weight 0.5 landmarks 1.6-2.2 cm / 0.34-0.50 deg, Gaussians 5.8-11.2 cm,
+    # ratio 0.15-0.38 (their depth from the renders is then exact). On this
     # map the two are close and each seed draws its own (their gain is on the real scenes,
     # README), so this checks that the landmarks localize at the Gaussians' level, not that
     # they beat them here.
