@@ -79,7 +79,7 @@ class TrainConfig:
     # 1.0% (Fine 0.47 -> 0.28 cm), tum_fr3_cabinet 8.2% -> 2.2% (Fine 1.98 -> 1.54 cm),
     # strecha_entry-P10 0.9% -> 0.27% (Fine 0.93 -> 2.09 cm, 3 queries); PSNR unchanged.
     # 0.2 -> 0.5 (README "What changed"; two seeds per scene, Fine per query against the
-    # same seed's 0.2 build): tum x0.77 (median 0.93 -> 0.67 cm, seed 1 1.01 -> 0.76),
+    # same seed's 0.2 build): tum x0.77 / x0.93 (medians 0.93 -> 0.67, 1.01 -> 0.76 cm),
     # ngp_fox x0.98 / x0.88, strecha x0.83 / x1.11 (3 queries); ngp_fox PSNR -0.5 dB, its
     # Coarse x1.05 / x1.18; the room (`make demo`) Fine 0.45 -> 0.40 cm; the test map's Coarse
     # on its landmarks 3.8-9.0 -> 1.6-2.2 cm over seeds 0-5
