@@ -55,7 +55,10 @@ def test_base_and_fine_refine_coarse(room_report):
     # Fine 0.65-2.46 / 0.098-0.352, Base / Coarse 0.37, Fine / Coarse 0.38; with
     # sparse_depth_weight 0.5 (the default since): Coarse 1.64-2.21, Base 0.84-1.29 /
     # 0.137-0.240, Fine 0.62-1.28 / 0.101-0.237, Base / Coarse 0.38-0.64, Fine / Coarse
-    # 0.28-0.65, 2 cm / 2 deg recall 5-6 of 6
+    # 0.28-0.65, 2 cm / 2 deg recall 5-6 of 6; with the blocked feature dots of the
+    # compiled backward (another float rounding): Coarse 1.66-3.16, Base 0.78-1.12 /
+    # 0.126-0.204, Fine 0.80-1.05 / 0.117-0.195, Base / Coarse 0.32-0.65, Fine / Coarse
+    # 0.32-0.64, recall 4-6 of 6
     assert b < 3.0 and f < 3.0, (b, f)
     assert v["base"]["median_rotation_deg"] < 0.6 and v["fine"]["median_rotation_deg"] < 0.45
     # 2 cm / 2 deg recall: 4-6 of 6 on most builds, 3 of 6 on the worst of eight builds that

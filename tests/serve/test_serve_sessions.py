@@ -41,7 +41,9 @@ def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, wal
     # frame 0.5-1.6 cm / 0.07-0.26 deg, the worst frame 0.7-3.1 cm on five builds and 6.9 cm
     # / 1.45 deg on one (the first tracked frame, from a relocalization 2.6 cm off; the
     # next ones back under 1.7 cm); with sparse_depth_weight 0.5 the median frame 0.5-1.2 cm /
-    # 0.06-0.20 deg, the worst 0.8-2.0 cm / 0.12-0.37 deg, the jump 0.5-1.8 cm
+    # 0.06-0.20 deg, the worst 0.8-2.0 cm / 0.12-0.37 deg, the jump 0.5-1.8 cm; with the
+    # blocked feature dots of the compiled backward the median 0.4-1.1 cm / 0.03-0.18 deg,
+    # the worst 0.8-1.7 cm / 0.11-0.30 deg, the jump 0.8-2.4 cm
     assert np.median([e[0] for e in errs]) < 0.02 and np.median([e[1] for e in errs]) < 0.4, errs
     assert all(dt < 0.08 and dr < 2.0 for dt, dr in errs), errs
     first = _post(client, frames[0][0], K, session="walk-1-check")

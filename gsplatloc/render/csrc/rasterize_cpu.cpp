@@ -14,7 +14,9 @@
 // pixel (p % 4, p / 4)); its contributions are dense rows, one per Gaussian that reaches
 // one of its pixels: lane mask, 16 weights w = alpha T, 16 alphas (Rows). The forward
 // sums w * values per lane; the backward scans the rows back to front, vectorised over
-// the lanes, with the pixels' feature gradients transposed to [D, 16] for the dots.
+// the lanes, with the pixels' feature gradients transposed to [D, 16] for the dots
+// (float: the dots and the feature-gradient sums of all of a sub-block's rows computed
+// first, as register-blocked products: row_dots_f, row_feature_grads_f64).
 //
 // Threads: OpenMP over tiles. The backward pass accumulates per tile into a tile-local
 // buffer, then into a per-thread buffer indexed by rank (position in the depth order),
@@ -899,42 +901,100 @@ inline void feature_dots(const S* f, const S* gt, int D, S out[SBP]) {
   for (int p = 0; p < SBP; ++p) out[p] = (part[0][p] + part[1][p]) + (part[2][p] + part[3][p]);
 }
 
-// float: feature_dots in native vectors, only for the vectors of lanes (VL pixels: two
-// rows of the 4x4 sub-block with AVX2) that the row reaches; the others are set to 0 (their
-// weight is 0, so the value is never used). Per lane the same sums in the same order.
-inline void feature_dots_f(const float* f, const float* gt, int D, uint32_t take, float out[SBP]) {
-  constexpr int K = 4;
-  constexpr uint32_t LANES = (uint32_t(1) << VL) - 1;
-  for (int k = 0; k < NV; ++k) {
-    const int o = k * VL;
-    if (!((take >> o) & LANES)) {
-      storeN(out + o, vfN{});
-      continue;
+// float, dense feature gradients: the backward's two products with the sub-block's
+// feature gradients as small matrix products over all its rows at once, register-blocked
+// (each loaded vector feeds several FMAs; the per-row loops had two loads per FMA):
+//   dots[r, p] = <f_r, dL/dfeature(p)>   (RD rows x 16 lanes at a time, over d)
+//   df_r += sum_p w[r, p] dL/dfeature(p)  (2 rows x CW channels at a time, over the
+//                                         lanes with a feature row)
+// Lanes a row does not reach get a dot that is never used (their weight is 0) and add
+// w = 0 exact zeros to df: df is the same, bit for bit, as the per-row loop that skipped
+// them; a dot is one sum over d in order (the per-row loop had 4 partial sums).
+constexpr int RD = 8 / NV;  // rows per block of dots: 8 accumulators
+
+// Keeps v in a register: GCC otherwise folds its load into each FMA that uses it (one
+// load per FMA, where the loop is bound by the loads, not by the FMAs).
+inline void in_register(vfN& v) {
+#if defined(__GNUC__) && defined(__AVX__)  // (the "x" constraint: an AVX register)
+  __asm__("" : "+x"(v));
+#else
+  (void)v;
+#endif
+}
+
+inline void row_dots_f(const TileLists<float>& tl, const Rows<float>& rw, const float* gt,
+                       int D, float* dots) {
+  int r = 0;
+  for (; r + RD <= rw.n; r += RD) {
+    const float* f[RD];
+    for (int j = 0; j < RD; ++j) f[j] = tl.feat[rw.idx[r + j]];
+    vfN acc[RD][NV] = {};
+    for (int d = 0; d < D; ++d) {
+      vfN gk[NV];
+      for (int k = 0; k < NV; ++k) {
+        gk[k] = loadN(gt + size_t(d) * SBP + k * VL);
+        in_register(gk[k]);
+      }
+      for (int j = 0; j < RD; ++j) {
+        const float fj = f[j][d];
+        for (int k = 0; k < NV; ++k) acc[j][k] += fj * gk[k];
+      }
     }
-    vfN part[K] = {};
-    int d = 0;
-    for (; d + K <= D; d += K)
-      for (int j = 0; j < K; ++j) part[j] += f[d + j] * loadN(gt + size_t(d + j) * SBP + o);
-    for (; d < D; ++d) part[0] += f[d] * loadN(gt + size_t(d) * SBP + o);
-    storeN(out + o, (part[0] + part[1]) + (part[2] + part[3]));
+    for (int j = 0; j < RD; ++j)
+      for (int k = 0; k < NV; ++k) storeN(dots + size_t(r + j) * SBP + k * VL, acc[j][k]);
+  }
+  for (; r < rw.n; ++r) {
+    const float* f = tl.feat[rw.idx[r]];
+    vfN acc[NV] = {};
+    for (int d = 0; d < D; ++d)
+      for (int k = 0; k < NV; ++k) acc[k] += f[d] * loadN(gt + size_t(d) * SBP + k * VL);
+    for (int k = 0; k < NV; ++k) storeN(dots + size_t(r) * SBP + k * VL, acc[k]);
   }
 }
 
-// float, D = 64: df += sum over the lanes of w[p] dL/dfeature(p), in registers, per
-// group of 4 lanes that the row reaches (lanes without a feature row read zeros).
-inline void feature_grads_f64(const LaneGrads<float>& lg, uint32_t take, const float* w,
-                              float* df) {
-  constexpr int V = 64 / VL;
-  vfN acc[V] = {};
-  for (int q = 0; q < SBP / 4; ++q) {
-    if (!((take >> (4 * q)) & 15)) continue;
-    for (int j = 4 * q; j < 4 * q + 4; ++j) {
-      const float wj = w[j];
-      const float* g = lg.gf[j];
-      for (int k = 0; k < V; ++k) acc[k] += wj * loadN(g + VL * k);
+// df_r (the row's feature-gradient sums in `local`, stride `stride`, after NG + NB) for
+// D = 64: per pair of rows and chunk of CW = 4 VL channels, 8 accumulators.
+inline void row_feature_grads_f64(const Rows<float>& rw, const LaneGrads<float>& lg,
+                                  float* local, int stride) {
+  constexpr int CV = 4, CW = CV * VL;
+  static_assert(64 % CW == 0, "64 channels in chunks of 4 vectors");
+  int r = 0;
+  for (; r + 2 <= rw.n; r += 2) {
+    const float* w0 = rw.w_row(r);
+    const float* w1 = rw.w_row(r + 1);
+    float* d0 = local + int64_t(rw.idx[r]) * stride + NG + NB;
+    float* d1 = local + int64_t(rw.idx[r + 1]) * stride + NG + NB;
+    for (int c0 = 0; c0 < 64; c0 += CW) {
+      vfN a0[CV] = {}, a1[CV] = {};
+      for (uint32_t bits = lg.fmask; bits; bits &= bits - 1) {
+        const int p = __builtin_ctz(bits);
+        const float* g = lg.gf[p] + c0;
+        const float u = w0[p], v = w1[p];
+        for (int k = 0; k < CV; ++k) {
+          vfN gk = loadN(g + VL * k);
+          in_register(gk);
+          a0[k] += u * gk;
+          a1[k] += v * gk;
+        }
+      }
+      for (int k = 0; k < CV; ++k) {
+        storeN(d0 + c0 + VL * k, loadN(d0 + c0 + VL * k) + a0[k]);
+        storeN(d1 + c0 + VL * k, loadN(d1 + c0 + VL * k) + a1[k]);
+      }
     }
   }
-  for (int k = 0; k < V; ++k) storeN(df + VL * k, loadN(df + VL * k) + acc[k]);
+  for (; r < rw.n; ++r) {
+    const float* w = rw.w_row(r);
+    float* df = local + int64_t(rw.idx[r]) * stride + NG + NB;
+    for (int c0 = 0; c0 < 64; c0 += CW) {
+      vfN a0[CV] = {};
+      for (uint32_t bits = lg.fmask; bits; bits &= bits - 1) {
+        const int p = __builtin_ctz(bits);
+        for (int k = 0; k < CV; ++k) a0[k] += w[p] * loadN(lg.gf[p] + c0 + VL * k);
+      }
+      for (int k = 0; k < CV; ++k) storeN(df + c0 + VL * k, loadN(df + c0 + VL * k) + a0[k]);
+    }
+  }
 }
 
 // float: the per-lane sums of one row of backward_sub_block (the loop of its generic
@@ -970,10 +1030,24 @@ inline void row_sums_f(const float* w, const float* al, const float* g, uint32_t
 // lanes, accumulating into `local` ([tile list length, stride]).
 template <typename S, int DC>
 void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>& ln,
-                        const LaneGrads<S>& lg, const BwdArgs<S>& a, S* local) {
+                        const LaneGrads<S>& lg, const BwdArgs<S>& a, S* local,
+                        std::vector<S>& dots) {
   const int D = DC > 0 ? DC : a.D;
   S suffix[SBP] = {};  // per pixel: sum over later contributors of w_j <dL/dout, v_j>
   const bool dense = dense_dots(lg.fmask);
+  // float with dense feature gradients: the dots of all rows first, and (D = 64) the
+  // feature-gradient sums, as blocked products (row_dots_f, row_feature_grads_f64)
+  constexpr bool blocked = std::is_same<S, float>::value;
+  constexpr bool blocked_df = blocked && DC == 64;
+  if constexpr (blocked) {
+    if (dense) {
+      if (dots.size() < size_t(rw.n) * SBP) dots.resize(size_t(rw.n) * SBP);
+      row_dots_f(tl, rw, lg.gt.data(), D, dots.data());
+    }
+  }
+  if constexpr (blocked_df) {
+    if (lg.fmask) row_feature_grads_f64(rw, lg, local, a.stride);
+  }
   for (int r = rw.n - 1; r >= 0; --r) {
     const int l = rw.idx[r];
     const S* w = rw.w_row(r);
@@ -982,8 +1056,8 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
     const S* v = tl.base[l];
     S g[SBP];
     if (dense) {
-      if constexpr (std::is_same<S, float>::value)
-        feature_dots_f(tl.feat[l], lg.gt.data(), D, take, g);
+      if constexpr (blocked)
+        std::copy(dots.data() + size_t(r) * SBP, dots.data() + size_t(r + 1) * SBP, g);
       else
         feature_dots<S, DC>(tl.feat[l], lg.gt.data(), D, g);
     } else {  // few feature lanes (a feature subset): per contributing lane
@@ -1027,11 +1101,8 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
     }
     S* acc = local + int64_t(l) * a.stride;
     add_lane_sums(sums, acc);
-    if (!lg.fmask) continue;
-    S* df = acc + NG + NB;
-    if constexpr (std::is_same<S, float>::value && DC == 64) {
-      feature_grads_f64(lg, take, w, df);
-    } else {
+    if constexpr (!blocked_df) {  // (else done above, row_feature_grads_f64)
+      S* df = acc + NG + NB;
       for (uint32_t bits = take & lg.fmask; bits; bits &= bits - 1) {
         const int p = __builtin_ctz(bits);
         const S wp = w[p];
@@ -1071,7 +1142,7 @@ int backward_tiles(const Packed<S>* p, int64_t m, const int32_t* offsets, const 
     TileLists<S> tl;
     Rows<S> rw;
     LaneGrads<S> lg;
-    std::vector<S> local;
+    std::vector<S> local, dots;
 #pragma omp for schedule(static, 1)  // deterministic for a given thread count
     for (int t = 0; t < gr.tiles(); ++t) {
       const int n = offsets[t + 1] - offsets[t];
@@ -1085,7 +1156,7 @@ int backward_tiles(const Packed<S>* p, int64_t m, const int32_t* offsets, const 
         sub_block_rows(tl, tl.sub[s], ln, rw);
         if (rw.n == 0) return;
         lg.load(ln, a);
-        backward_sub_block<S, DC>(tl, rw, ln, lg, a, local.data());
+        backward_sub_block<S, DC>(tl, rw, ln, lg, a, local.data(), dots);
       });
       for (int l = 0; l < n; ++l) {
         if (l + 4 < n) {  // scattered ranks: prefetch the destination rows
