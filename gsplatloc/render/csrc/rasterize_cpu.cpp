@@ -450,44 +450,61 @@ void sub_block_rows<float>(const TileLists<float>& tl, const std::vector<int>& l
   }
   uint32_t alive = ln.valid;
   rw.reserve(int(lst.size()));
-  for (int l : lst) {
-    if (!alive) break;
-    const Packed<float>& e = tl.g[l];
-    vfN q[NV];
-    viN near{};
-    for (int k = 0; k < NV; ++k) {
-      const vfN dx = px[k] - e.mx, dy = py[k] - e.my;
-      q[k] = e.a * dx * dx + (2.0f * e.b) * dx * dy + e.c * dy * dy;
-      near |= q[k] <= e.qmax;
+  // In chunks of CH listed Gaussians: first their alphas (independent of each other: the
+  // exps' long polynomial chains overlap), then the compositing front to back (a short
+  // chain through T). The same operations per lane as one pass: the same rows bit for bit;
+  // at most a chunk of alphas computed past the point where every pixel has stopped.
+  constexpr int CH = 16;
+  vfN al[CH][NV];
+  int li[CH];
+  const int n = int(lst.size());
+  for (int c0 = 0; c0 < n && alive; c0 += CH) {
+    const int c1 = std::min(n, c0 + CH);
+    int m = 0;
+    for (int c = c0; c < c1; ++c) {
+      const int l = lst[c];
+      const Packed<float>& e = tl.g[l];
+      vfN q[NV];
+      viN near{};
+      for (int k = 0; k < NV; ++k) {
+        const vfN dx = px[k] - e.mx, dy = py[k] - e.my;
+        q[k] = e.a * dx * dx + (2.0f * e.b) * dx * dy + e.c * dy * dy;
+        near |= q[k] <= e.qmax;
+      }
+      // no pixel centre inside its ellipse {alpha >= 1/255} (the culling box holds the
+      // ellipse, not only it): no row, nothing changes; skip the exp
+      if (!lane_bits(near)) continue;
+      for (int k = 0; k < NV; ++k) {
+        vfN ak = e.o * exp_neg_v(-0.5f * q[k]);
+        ak = q[k] <= e.qmax ? ak : vfN{};
+        al[m][k] = ak < float(ALPHA_MAX) ? ak : vfN{} + float(ALPHA_MAX);
+      }
+      li[m++] = l;
     }
-    // no pixel centre inside its ellipse {alpha >= 1/255} (the culling box holds the
-    // ellipse, not only it): no row, nothing changes; skip the exp
-    if (!lane_bits(near)) continue;
-    vfN wt[NV], a[NV];
-    uint32_t bits = 0, still = 0;
-    for (int k = 0; k < NV; ++k) {
-      vfN ak = e.o * exp_neg_v(-0.5f * q[k]);
-      ak = q[k] <= e.qmax ? ak : vfN{};
-      ak = ak < float(ALPHA_MAX) ? ak : vfN{} + float(ALPHA_MAX);
-      const vfN nT = T[k] * (1.0f - ak);
-      const viN use = live[k] & (ak >= float(ALPHA_MIN));
-      const viN stop = use & (nT <= float(T_MIN));
-      const viN take = use & ~stop;
-      live[k] &= ~stop;
-      still |= lane_bits(live[k]) << (k * VL);
-      bits |= lane_bits(take) << (k * VL);
-      wt[k] = take ? ak * T[k] : vfN{};
-      T[k] = take ? nT : T[k];
-      a[k] = ak;
-    }
-    alive = still;
-    if (!bits) continue;
-    const int r = rw.n++;
-    rw.idx[r] = l;
-    rw.mask[r] = bits;
-    for (int k = 0; k < NV; ++k) {
-      storeN(rw.w.data() + size_t(r) * SBP + k * VL, wt[k]);
-      storeN(rw.alpha.data() + size_t(r) * SBP + k * VL, a[k]);
+    for (int i = 0; i < m && alive; ++i) {
+      vfN wt[NV];
+      uint32_t bits = 0, still = 0;
+      for (int k = 0; k < NV; ++k) {
+        const vfN ak = al[i][k];
+        const vfN nT = T[k] * (1.0f - ak);
+        const viN use = live[k] & (ak >= float(ALPHA_MIN));
+        const viN stop = use & (nT <= float(T_MIN));
+        const viN take = use & ~stop;
+        live[k] &= ~stop;
+        still |= lane_bits(live[k]) << (k * VL);
+        bits |= lane_bits(take) << (k * VL);
+        wt[k] = take ? ak * T[k] : vfN{};
+        T[k] = take ? nT : T[k];
+      }
+      alive = still;
+      if (!bits) continue;
+      const int r = rw.n++;
+      rw.idx[r] = li[i];
+      rw.mask[r] = bits;
+      for (int k = 0; k < NV; ++k) {
+        storeN(rw.w.data() + size_t(r) * SBP + k * VL, wt[k]);
+        storeN(rw.alpha.data() + size_t(r) * SBP + k * VL, al[i][k]);
+      }
     }
   }
 }
