@@ -40,6 +40,8 @@ def load_errors(spec: str) -> tuple[str, dict[str, tuple[float, float]]]:
         index = int(line_no)
     else:
         index = 0
+    if not Path(path).is_file():
+        raise SystemExit(f"{spec}: no such file {path}")
     text = Path(path).read_text()
     try:
         data = json.loads(text)
