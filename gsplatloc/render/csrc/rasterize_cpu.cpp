@@ -650,9 +650,24 @@ void forward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>
   const uint32_t fmask = feature_rows(ln, a, row);
   if (!fmask) return;
   if constexpr (std::is_same<S, float>::value && DC == 64) {
+    // the sums go to a sub-block buffer (facc, [16, 64]), then whole rows to the output
+    // with streaming stores: no read of the destination lines for ownership (a 640x480
+    // feature image is 79 MB written once) where the rows are 32-byte aligned
     float* dst[SBP];
-    for (int p = 0; p < SBP; ++p) dst[p] = (fmask >> p) & 1 ? a.feat_out + row[p] * D : nullptr;
+    for (int p = 0; p < SBP; ++p) dst[p] = (fmask >> p) & 1 ? facc + size_t(p) * D : nullptr;
     features_f64(tl, rw, fmask, dst, fp, wc);
+    for (uint32_t bits = fmask; bits; bits &= bits - 1) {
+      const int p = __builtin_ctz(bits);
+      float* o = a.feat_out + row[p] * D;
+      const float* src = facc + size_t(p) * D;
+#if defined(__AVX2__) || defined(__AVX512F__)
+      if ((reinterpret_cast<uintptr_t>(o) & 31) == 0) {
+        for (int d = 0; d < 64; d += 8) _mm256_stream_ps(o + d, _mm256_loadu_ps(src + d));
+        continue;
+      }
+#endif
+      std::copy(src, src + D, o);
+    }
     return;
   }
   features_sparse(tl, rw, fmask, D, facc);
@@ -705,6 +720,9 @@ void forward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ra
         forward_sub_block<S, DC>(tl, rw, ln, a, facc.data(), fp, wc);
       });
     }
+#if defined(__AVX2__) || defined(__AVX512F__)
+    _mm_sfence();  // the streaming stores visible before the threads join
+#endif
   }
 }
 
