@@ -108,7 +108,8 @@ def test_coarse_with_landmarks_recovers_the_poses(room_map, room_scene, landmark
     # sparse_depth_weight 0.5 landmarks 1.6-2.2 cm / 0.34-0.50 deg, Gaussians 5.8-11.2 cm,
     # ratio 0.15-0.38 (their depth from the renders is then exact); with the blocked
     # feature dots of the compiled backward landmarks 1.7-3.2 cm / 0.26-0.58 deg, Gaussians
-    # 5.2-10.0 cm, ratio 0.19-0.38. On this
+    # 5.2-10.0 cm, ratio 0.19-0.38; with its 2 x 2 tile blocks 1.5-3.4 cm / 0.34-0.58 deg,
+    # Gaussians 6.3-10.6 cm, ratio 0.18-0.48. On this
     # map the two are close and each seed draws its own (their gain is on the real scenes,
     # README), so this checks that the landmarks localize at the Gaussians' level, not that
     # they beat them here.

@@ -43,7 +43,9 @@ def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, wal
     # next ones back under 1.7 cm); with sparse_depth_weight 0.5 the median frame 0.5-1.2 cm /
     # 0.06-0.20 deg, the worst 0.8-2.0 cm / 0.12-0.37 deg, the jump 0.5-1.8 cm; with the
     # blocked feature dots of the compiled backward the median 0.4-1.1 cm / 0.03-0.18 deg,
-    # the worst 0.8-1.7 cm / 0.11-0.30 deg, the jump 0.8-2.4 cm
+    # the worst 0.8-1.7 cm / 0.11-0.30 deg, the jump 0.8-2.4 cm; with its 2 x 2 tile blocks
+    # the median 0.5-1.0 cm / 0.05-0.15 deg, the worst 1.0-1.7 cm / 0.17-0.30 deg, the jump
+    # 0.8-2.0 cm
     assert np.median([e[0] for e in errs]) < 0.02 and np.median([e[1] for e in errs]) < 0.4, errs
     assert all(dt < 0.08 and dr < 2.0 for dt, dr in errs), errs
     first = _post(client, frames[0][0], K, session="walk-1-check")

@@ -18,10 +18,10 @@
 // (float: the dots and the feature-gradient sums of all of a sub-block's rows computed
 // first, as register-blocked products: row_dots_f, row_feature_grads_f64).
 //
-// Threads: OpenMP over tiles. The backward pass accumulates per tile into a tile-local
-// buffer, then into a per-thread buffer indexed by rank (position in the depth order),
-// reduced at the end in thread order: no atomics, and with tiles dealt round-robin
-// (static schedule) the gradients are deterministic for a given thread count.
+// Threads: OpenMP over blocks of 2 x 2 tiles. The backward pass accumulates per block into
+// a block-local buffer, then into a per-thread buffer indexed by rank (position in the
+// depth order), reduced at the end in thread order: no atomics, and with blocks dealt
+// round-robin (static schedule) the gradients are deterministic for a given thread count.
 #include <torch/types.h>
 
 #include <omp.h>
@@ -173,11 +173,12 @@ std::pair<torch::Tensor, torch::Tensor> bin(const Packed<S>* p, int64_t m, const
 // The tile's Gaussians gathered, and per sub-block the local indices that can reach it.
 // Their base channels and features are copied into contiguous tile-local rows (`vals`,
 // [n, NB + D]): the compositing loops read them once per sub-block, and scattered rows
-// of the [N, D] input would miss the caches each time. The forward gathers a block of
+// of the [N, D] input would miss the caches each time. Both passes gather a block of
 // SPAN x SPAN tiles at once (build_block): a Gaussian listed in several of its tiles is
-// copied once (fewer scattered reads), and enters the lists of a tile's sub-blocks only
-// where that tile listed it, so that every pixel sees the Gaussians of its own tile's
-// list, in its order: the outputs of a per-tile pass, bit for bit.
+// copied once (fewer scattered reads; in the backward its sums leave the block once), and
+// enters the lists of a tile's sub-blocks only where that tile listed it, so that every
+// pixel sees the Gaussians of its own tile's list, in its order: the outputs of a per-tile
+// pass, bit for bit.
 constexpr int SPAN = 2;
 
 template <typename S>
@@ -189,12 +190,6 @@ struct TileLists {
   std::vector<int32_t> uniq;                // build_block: the block's ranks, ascending
   std::vector<uint8_t> tiles;               //   and the bit mask of the tiles listing each
   int ns = TILE / SB;                       // sub-blocks per side of the tile or block
-
-  // One tile (tx, ty): its list rk[0, n) (ranks, ascending), sub-blocks sy * 4 + sx.
-  void build(const Packed<S>* p, const int32_t* rk, int n, const int64_t* order,
-             const S* base_vals, const S* feat_vals, int D, int tx, int ty) {
-    fill(p, rk, nullptr, n, order, base_vals, feat_vals, D, tx * TILE, ty * TILE, 1);
-  }
 
   // The block of SPAN x SPAN tiles whose first tile is (tx0, ty0): the union of their
   // lists (tile b = (ty - ty0) * SPAN + (tx - tx0), list lists[b][0, lens[b]), ascending).
@@ -689,6 +684,25 @@ inline void for_sub_blocks(int tx0, int ty0, int span, const Grid& gr, F&& fn) {
   }
 }
 
+// The tile lists of block blk (blocks of SPAN x SPAN tiles, bx per row) for
+// TileLists::build_block: its first tile (tx0, ty0); returns their total length.
+inline int block_lists(int blk, int bx, const int32_t* offsets, const int32_t* ranks,
+                       const Grid& gr, const int32_t* lists[SPAN * SPAN], int lens[SPAN * SPAN],
+                       int& tx0, int& ty0) {
+  tx0 = (blk % bx) * SPAN;
+  ty0 = (blk / bx) * SPAN;
+  int total = 0;
+  for (int b = 0; b < SPAN * SPAN; ++b) {
+    const int tx = tx0 + b % SPAN, ty = ty0 + b / SPAN;
+    const bool in = tx < gr.tiles_x && ty < gr.tiles_y;
+    const int t = ty * gr.tiles_x + tx;
+    lists[b] = in ? ranks + offsets[t] : ranks;
+    lens[b] = in ? offsets[t + 1] - offsets[t] : 0;
+    total += lens[b];
+  }
+  return total;
+}
+
 template <typename S, int DC>
 void forward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ranks,
                    const Grid& gr, const FwdArgs<S>& a) {
@@ -703,16 +717,9 @@ void forward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ra
     std::vector<S> wc;
 #pragma omp for schedule(dynamic, 1)
     for (int blk = 0; blk < bx * by; ++blk) {
-      const int tx0 = (blk % bx) * SPAN, ty0 = (blk / bx) * SPAN;
       const int32_t* lists[SPAN * SPAN];
-      int lens[SPAN * SPAN];
-      for (int b = 0; b < SPAN * SPAN; ++b) {
-        const int tx = tx0 + b % SPAN, ty = ty0 + b / SPAN;
-        const bool in = tx < gr.tiles_x && ty < gr.tiles_y;
-        const int t = ty * gr.tiles_x + tx;
-        lists[b] = in ? ranks + offsets[t] : ranks;
-        lens[b] = in ? offsets[t + 1] - offsets[t] : 0;
-      }
+      int lens[SPAN * SPAN], tx0, ty0;
+      block_lists(blk, bx, offsets, ranks, gr, lists, lens, tx0, ty0);
       tl.build_block(p, lists, lens, a.order, a.base_vals, a.feat_vals, a.D, tx0, ty0);
       for_sub_blocks(tx0, ty0, SPAN, gr, [&](int s, int x0, int y0) {
         const Lanes<S> ln(x0, y0, gr);
@@ -1178,15 +1185,20 @@ int backward_tiles(const Packed<S>* p, int64_t m, const int32_t* offsets, const 
     Rows<S> rw;
     LaneGrads<S> lg;
     std::vector<S> local, dots;
+    // blocks of SPAN x SPAN tiles, gathered once as in the forward (TileLists::build_block):
+    // a Gaussian listed in several of the block's tiles is copied, and its sums are added
+    // to the per-thread buffers, once per block instead of once per tile
+    const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
 #pragma omp for schedule(static, 1)  // deterministic for a given thread count
-    for (int t = 0; t < gr.tiles(); ++t) {
-      const int n = offsets[t + 1] - offsets[t];
-      if (n == 0) continue;
-      const int32_t* rk = ranks + offsets[t];
-      tl.build(p, rk, n, a.order, a.base_vals, a.feat_vals, D, t % gr.tiles_x,
-               t / gr.tiles_x);
+    for (int blk = 0; blk < bx * by; ++blk) {
+      const int32_t* lists[SPAN * SPAN];
+      int lens[SPAN * SPAN], tx0, ty0;
+      if (block_lists(blk, bx, offsets, ranks, gr, lists, lens, tx0, ty0) == 0) continue;
+      tl.build_block(p, lists, lens, a.order, a.base_vals, a.feat_vals, D, tx0, ty0);
+      const int n = int(tl.g.size());
+      const int32_t* rk = tl.uniq.data();  // row l of the block: rank rk[l]
       local.assign(int64_t(n) * a.stride, S(0));
-      for_sub_blocks(t % gr.tiles_x, t / gr.tiles_x, 1, gr, [&](int s, int x0, int y0) {
+      for_sub_blocks(tx0, ty0, SPAN, gr, [&](int s, int x0, int y0) {
         const Lanes<S> ln(x0, y0, gr);
         sub_block_rows(tl, tl.sub[s], ln, rw);
         if (rw.n == 0) return;
