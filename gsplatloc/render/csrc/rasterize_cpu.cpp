@@ -189,7 +189,7 @@ struct TileLists {
   std::vector<int> sub[SPAN * SPAN * NSB];  // sub-block (sy, sx) of the block: sy * ns + sx
   std::vector<int32_t> uniq;                // build_block: the block's ranks, ascending
   std::vector<uint8_t> tiles;               //   and the bit mask of the tiles listing each
-  int ns = TILE / SB;                       // sub-blocks per side of the tile or block
+  static constexpr int ns = SPAN * (TILE / SB);  // sub-blocks per side of the block
 
   // The block of SPAN x SPAN tiles whose first tile is (tx0, ty0): the union of their
   // lists (tile b = (ty - ty0) * SPAN + (tx - tx0), list lists[b][0, lens[b]), ascending).
@@ -217,19 +217,20 @@ struct TileLists {
       tiles[n++] = bits;
     }
     fill(p, uniq.data(), tiles.data(), n, order, base_vals, feat_vals, D, tx0 * TILE,
-         ty0 * TILE, SPAN);
+         ty0 * TILE);
   }
 
  private:
+  // Rows of the block's ranks rk[0, n), those of row l listed by the block's tiles in the
+  // bits of bits[l]; the block's pixel (0, 0) is (x0, y0).
   void fill(const Packed<S>* p, const int32_t* rk, const uint8_t* bits, int n,
             const int64_t* order, const S* base_vals, const S* feat_vals, int D, int x0,
-            int y0, int span) {
+            int y0) {
     g.resize(n);
     base.resize(n);
     feat.resize(n);
     const int row = NB + D;
     vals.resize(size_t(n) * row);
-    ns = span * (TILE / SB);
     for (int i = 0; i < ns * ns; ++i) sub[i].clear();
     constexpr int tsb = TILE / SB;  // sub-blocks per tile side
     constexpr int AHEAD = 8;  // the ranks are scattered: prefetch their rows
@@ -254,10 +255,10 @@ struct TileLists {
       int sx0, sx1, sy0, sy1;  // sub-blocks meeting the culling box (block-relative)
       cells_meeting(double(e.mx) - x0, e.ex, SB, ns, sx0, sx1);
       cells_meeting(double(e.my) - y0, e.ey, SB, ns, sy0, sy1);
-      const unsigned listed = bits ? bits[l] : 1u;  // the tiles (of the block) listing it
+      const unsigned listed = bits[l];  // the tiles (of the block) listing it
       for (int sy = sy0; sy < sy1; ++sy)
         for (int sx = sx0; sx < sx1; ++sx)
-          if ((listed >> ((sy / tsb) * span + sx / tsb)) & 1) sub[sy * ns + sx].push_back(l);
+          if ((listed >> ((sy / tsb) * SPAN + sx / tsb)) & 1) sub[sy * ns + sx].push_back(l);
     }
   }
 };
@@ -672,11 +673,11 @@ void forward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S>
   }
 }
 
-// Calls fn(sub-block index, x0, y0) for the sub-blocks inside the image of the span x span
-// tiles whose first tile is (tx0, ty0).
+// Calls fn(sub-block index, x0, y0) for the sub-blocks inside the image of the block of
+// SPAN x SPAN tiles whose first tile is (tx0, ty0).
 template <typename F>
-inline void for_sub_blocks(int tx0, int ty0, int span, const Grid& gr, F&& fn) {
-  const int ns = span * (TILE / SB);  // sub-blocks per side, indexed as TileLists::sub
+inline void for_sub_blocks(int tx0, int ty0, const Grid& gr, F&& fn) {
+  constexpr int ns = TileLists<float>::ns;  // sub-blocks per side, indexed as TileLists::sub
   for (int s = 0; s < ns * ns; ++s) {
     const int x0 = tx0 * TILE + (s % ns) * SB;
     const int y0 = ty0 * TILE + (s / ns) * SB;
@@ -721,7 +722,7 @@ void forward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ra
       int lens[SPAN * SPAN], tx0, ty0;
       block_lists(blk, bx, offsets, ranks, gr, lists, lens, tx0, ty0);
       tl.build_block(p, lists, lens, a.order, a.base_vals, a.feat_vals, a.D, tx0, ty0);
-      for_sub_blocks(tx0, ty0, SPAN, gr, [&](int s, int x0, int y0) {
+      for_sub_blocks(tx0, ty0, gr, [&](int s, int x0, int y0) {
         const Lanes<S> ln(x0, y0, gr);
         sub_block_rows(tl, tl.sub[s], ln, rw);
         forward_sub_block<S, DC>(tl, rw, ln, a, facc.data(), fp, wc);
@@ -1198,7 +1199,7 @@ int backward_tiles(const Packed<S>* p, int64_t m, const int32_t* offsets, const 
       const int n = int(tl.g.size());
       const int32_t* rk = tl.uniq.data();  // row l of the block: rank rk[l]
       local.assign(int64_t(n) * a.stride, S(0));
-      for_sub_blocks(tx0, ty0, SPAN, gr, [&](int s, int x0, int y0) {
+      for_sub_blocks(tx0, ty0, gr, [&](int s, int x0, int y0) {
         const Lanes<S> ln(x0, y0, gr);
         sub_block_rows(tl, tl.sub[s], ln, rw);
         if (rw.n == 0) return;
