@@ -1,6 +1,6 @@
 """Error budget of a map: where each centimetre of localization error comes from.
 
-    .venv/bin/python benchmarks/error_budget.py SCENE [--map MAP] [--work DIR]
+    .venv/bin/python benchmarks/error_budget.py SCENE [--map MAP] [--work DIR] [--queries-in-map]
                                                [--iterations N] [--perturb-cm C] [--perturb-deg D]
 
 SCENE is a scene folder (any layout) or 'generated'. Without --map the map is built
@@ -22,6 +22,16 @@ JSON line; per-query rows go to WORK/error_budget.json. For every query:
 - ``coarse_inliers_within_1px`` / ``_3px``: the share of Coarse's PnP inliers whose
   map point projects, at the ground-truth pose, within 1 (3) px of its keypoint at
   640 px (the precision of what Coarse matches against).
+- ``query_psnr`` / ``query_psnr_aligned``: the map's render at each query's ground-truth
+  pose against its image (mean dB; aligned: after a gain and bias per channel, the
+  query's exposure factored out), at the localizer's resolution.
+
+``--queries-in-map`` builds the map (WORK/map_with_queries) with the query frames among
+its mapping frames, at their ground-truth poses (the scene's 3D points stay those of the
+mapping frames): a ceiling, not a result. What its queries score is what the same
+settings reach on views they were fitted to, so it bounds what held-out views can
+reach (PSNR) and shows how far Base and Fine move from the ground truth on a map made
+for that very image (``map_frames`` in the line: the map's own mapping-frame count).
 Errors in cm (scene units x 100) and degrees; medians over the queries in the line.
 """
 from __future__ import annotations
@@ -35,6 +45,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from _common import work_and_scene
 
 from gsplatloc.evaluation.metrics import pose_error
@@ -43,6 +54,7 @@ from gsplatloc.geometry import rotation_from_axis_angle
 from gsplatloc.localize import Localizer, LocalizerConfig
 from gsplatloc.localize.pnp import solve_pnp
 from gsplatloc.mapping import GaussianMap, build_map, cpu_or_gpu_defaults
+from gsplatloc.mapping.losses import psnr_and_aligned
 from gsplatloc.util import write_json
 from gsplatloc.util.constants import REFERENCE_SIDE_PX
 
@@ -96,6 +108,17 @@ def depth_error(loc: Localizer, scene, frame) -> tuple[float | None, float | Non
     return float(np.median(np.abs(rel))), float(np.median(rel))
 
 
+def render_psnr(loc: Localizer, frame) -> tuple[float, float]:
+    """(PSNR, aligned PSNR) in dB of the map's render at ``frame``'s ground-truth pose
+    against its image, at the localizer's max_side (what the build reports for its
+    query views, computed here for any map: also one built with the queries in it)."""
+    cam = frame.camera.with_max_side(loc.config.max_side)
+    out = loc._render(frame.R, frame.t, cam.K, cam.width, cam.height, features=False)
+    img = frame.with_max_side(loc.config.max_side).load_image()
+    image = torch.from_numpy(img).to(out.rgb).reshape(-1, 3) / 255.0
+    return psnr_and_aligned(out.rgb.clamp(0, 1).reshape(-1, 3), image)
+
+
 def refine_from(loc: Localizer, img, frame, R, t, variant: str) -> tuple[float, float]:
     r = loc.localize(img, frame.camera.K, variant=variant, prior=(R, t))
     dt, dr = pose_error(r.R, r.t, frame.R, frame.t)
@@ -121,16 +144,21 @@ def main(argv=None) -> int:
     ap.add_argument("--perturb-cm", type=float, default=3.0)
     ap.add_argument("--perturb-deg", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--queries-in-map", action="store_true",
+                    help="build the map with the query frames among its mapping frames (a ceiling)")
     args = ap.parse_args(argv)
     work, scene = work_and_scene(args.scene, args.work, "gsplatloc-budget-", args.seed)
-    map_dir = args.map or work / "map"
+    map_dir = args.map or work / ("map_with_queries" if args.queries_in_map else "map")
     build_s = None
     if not (map_dir / "map.ply").is_file():
         cfg = cpu_or_gpu_defaults("cpu")
         if args.iterations:
             cfg = dataclasses.replace(cfg, iterations=args.iterations)
         t0 = time.time()
-        build_map(scene, cfg, out=map_dir, resume=True)
+        train_scene = scene
+        if args.queries_in_map:  # the queries trained on at their ground-truth poses
+            train_scene = dataclasses.replace(scene, mapping=scene.mapping + scene.queries, queries=[])
+        build_map(train_scene, cfg, out=map_dir, resume=True)
         build_s = round(time.time() - t0, 1)
     gm = GaussianMap.load(map_dir)
     locs = {"gaussians": Localizer(gm, "cpu", LocalizerConfig(coarse_targets="gaussians"))}
@@ -150,11 +178,13 @@ def main(argv=None) -> int:
         row["base_from_perturbed"] = refine_from(loc, img, f, *perturbed(f, args.perturb_cm, args.perturb_deg, rng),
                                                  "base")
         row["depth_rel_error"], row["depth_signed_error"] = depth_error(loc, scene, f)
+        row["psnr"], row["psnr_aligned"] = render_psnr(loc, f)
         rows.append(row)
     line = {"scene": scene.name, "map": str(map_dir), "num_gaussians": len(gm),
             "num_landmarks": len(gm.landmarks) if gm.landmarks is not None else 0, "build_s": build_s,
-            "query_psnr": gm.meta.get("training", {}).get("query", {}).get("psnr"),
-            "query_psnr_aligned": gm.meta.get("training", {}).get("query", {}).get("psnr_aligned"),
+            "map_frames": gm.meta.get("training", {}).get("num_mapping_frames"),
+            "query_psnr": round(float(np.mean([r["psnr"] for r in rows])), 3),
+            "query_psnr_aligned": round(float(np.mean([r["psnr_aligned"] for r in rows])), 3),
             "perturbation": {"cm": args.perturb_cm, "deg": args.perturb_deg}, "num_queries": len(rows)}
     for k in locs:
         c = [r[f"coarse_{k}"] for r in rows]

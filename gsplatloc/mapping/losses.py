@@ -11,12 +11,13 @@ compiled kernel computes the same (``csrc/ssim_cpu.cpp``, see :func:`ssim`).
 from __future__ import annotations
 
 import functools
+import math
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["ssim", "gaussian_window", "aligned_mse"]
+__all__ = ["ssim", "gaussian_window", "aligned_mse", "psnr_and_aligned"]
 
 
 def aligned_mse(render: Tensor, image: Tensor) -> float:
@@ -27,6 +28,15 @@ def aligned_mse(render: Tensor, image: Tensor) -> float:
     am, bm = a.mean(0), b.mean(0)
     gain = ((a - am) * (b - bm)).sum(0) / ((a - am) ** 2).sum(0).clamp_min(1e-12)
     return float(((gain * (a - am) + bm - b) ** 2).mean())
+
+
+def psnr_and_aligned(render: Tensor, image: Tensor) -> tuple[float, float]:
+    """(PSNR, aligned PSNR) in dB of ``render`` [P,C] against ``image`` [P,C], values in
+    [0, 1]: the plain one, and the one after :func:`aligned_mse`'s gain and bias per
+    channel (the render's photometry with the image's exposure factored out)."""
+    a, b = render.double(), image.double()
+    mse = float(((a - b) ** 2).mean())
+    return -10.0 * math.log10(max(mse, 1e-10)), -10.0 * math.log10(max(aligned_mse(a, b), 1e-10))
 
 _C1 = 0.01 ** 2
 _C2 = 0.03 ** 2

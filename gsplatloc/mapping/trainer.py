@@ -43,7 +43,7 @@ from ..errors import GsplatlocError, MapError
 from ..features import DESCRIPTOR_DIM, get_extractor, image_to_tensor, sample_dense
 from ..data.scene import Frame, Scene
 from .gaussians import GaussianMap
-from .losses import aligned_mse, ssim as fused_ssim
+from .losses import psnr_and_aligned, ssim as fused_ssim
 from .strategy import DensifyConfig, DensifyStrategy
 from ..util import atomic_path, resolve_device
 from ..util.config import ConfigError, check_config
@@ -504,10 +504,9 @@ def evaluate_views(trainer: Trainer, views: list[TrainView], grid_step: int = 4)
                                 indexing="ij")
         pix = (ys * W + xs).reshape(-1).to(trainer.device)
         out = trainer.render(view, feature_pixels=pix, sh_degree=trainer._active_sh(trainer.step))
-        a, b = out.rgb.clamp(0, 1).reshape(-1, 3).double(), view.image.reshape(-1, 3).double()
-        mse = ((a - b) ** 2).mean().clamp_min(1e-10)
-        psnrs.append(float(-10 * torch.log10(mse)))
-        aligned.append(-10 * math.log10(max(aligned_mse(a, b), 1e-10)))
+        p, pa = psnr_and_aligned(out.rgb.clamp(0, 1).reshape(-1, 3), view.image.reshape(-1, 3))
+        psnrs.append(p)
+        aligned.append(pa)
         target = feature_targets(view, pix, W, H)
         cos = F.cosine_similarity(out.features, target, dim=-1)
         valid = out.alpha.reshape(-1)[pix] > 0.5

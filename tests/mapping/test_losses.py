@@ -1,4 +1,6 @@
 """The fused SSIM of the training loss against kornia's reference implementation."""
+import math
+
 import kornia
 import pytest
 import torch
@@ -118,3 +120,20 @@ def test_aligned_mse_factors_out_gain_and_bias_per_channel():
     assert float((render - image).pow(2).mean()) > 50 * aligned_mse(render, image)
     # no better than the plain error when the images already agree
     assert aligned_mse(render, render + noise) <= float(noise.pow(2).mean()) + 1e-12
+
+
+def test_psnr_and_aligned_in_db():
+    from gsplatloc.mapping.losses import psnr_and_aligned
+
+    g = torch.Generator().manual_seed(1)
+    render = torch.rand(4000, 3, generator=g)
+    noise = 0.02 * torch.randn(4000, 3, generator=g)
+    psnr, aligned = psnr_and_aligned(render, render + noise)
+    assert psnr == pytest.approx(-10 * math.log10(float(noise.pow(2).mean())), abs=1e-6)
+    assert aligned >= psnr - 1e-9  # a gain and bias fit never explains less
+    # an exposure change costs the plain PSNR, not the aligned one
+    psnr_e, aligned_e = psnr_and_aligned(render, 0.7 * render + 0.1 + noise)
+    assert aligned_e == pytest.approx(aligned, abs=0.1)
+    assert psnr_e < psnr - 5
+    # identical images: capped, not infinite
+    assert psnr_and_aligned(render, render) == (100.0, 100.0)
