@@ -16,9 +16,64 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <vector>
+#if defined(__AVX2__) || defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 namespace gsplatloc_project {
+
+// The forward's geometry runs on PVL Gaussians at once in float (GCC/Clang vector
+// extensions, one Gaussian per lane) where the machine has AVX2 / AVX-512: one Gaussian's
+// chain of divisions and square roots is long and latency-bound, the lanes run it side by
+// side. geometry() and clamp_tan() below are written once for both (Lane<S>: the type of
+// a comparison and of a literal); the operations per Gaussian are the same, IEEE-exact
+// (no contraction in ISO C++), so both give the same bits.
+#if defined(__AVX512F__)
+constexpr int PVL = 16;
+#elif defined(__AVX2__)
+constexpr int PVL = 8;
+#else
+constexpr int PVL = 0;
+#endif
+#if defined(__AVX2__) || defined(__AVX512F__)
+typedef float pvf __attribute__((vector_size(4 * PVL)));
+typedef int32_t pvi __attribute__((vector_size(4 * PVL)));
+#endif
+
+template <typename S>
+struct Lane {
+  using M = bool;  // a comparison's result
+  static S lit(double x) { return S(x); }
+};
+template <typename S>
+inline S psqrt(S x) { return std::sqrt(x); }
+template <typename S>
+inline S pmax(S a, S b) { return (a < b) ? b : a; }  // std::max(a, b)
+#if defined(__AVX2__) || defined(__AVX512F__)
+template <>
+struct Lane<pvf> {
+  using M = pvi;
+  static pvf lit(double x) { return pvf{} + float(x); }
+};
+inline pvf psqrt(pvf x) {
+#if defined(__AVX512F__)
+  __m512 r = _mm512_sqrt_ps(reinterpret_cast<__m512&>(x));
+#else
+  __m256 r = _mm256_sqrt_ps(reinterpret_cast<__m256&>(x));
+#endif
+  return reinterpret_cast<pvf&>(r);
+}
+inline pvf pceil(pvf x) {
+#if defined(__AVX512F__)
+  __m512 r = _mm512_roundscale_ps(reinterpret_cast<__m512&>(x), _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC);
+#else
+  __m256 r = _mm256_round_ps(reinterpret_cast<__m256&>(x), _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC);
+#endif
+  return reinterpret_cast<pvf&>(r);
+}
+#endif
 
 // SH constants of sh.py (3DGS / gsplat basis)
 constexpr double C0 = 0.28209479177387814;
@@ -72,11 +127,12 @@ Camera<S> make_camera(const torch::Tensor& viewmat, const torch::Tensor& K,
 // min(max(u, -lo), hi) and its derivative by torch's rules (ties: half the gradient)
 template <typename S>
 inline S clamp_tan(S u, S lo, S hi, S& d) {
+  using L = Lane<S>;
   const S nlo = -lo;
   const S v = u > nlo ? u : nlo;
-  const S d1 = u > nlo ? S(1) : (u == nlo ? S(0.5) : S(0));
+  const S d1 = u > nlo ? L::lit(1) : (u == nlo ? L::lit(0.5) : L::lit(0));
   const S r = v < hi ? v : hi;
-  const S d2 = v < hi ? S(1) : (v == hi ? S(0.5) : S(0));
+  const S d2 = v < hi ? L::lit(1) : (v == hi ? L::lit(0.5) : L::lit(0));
   d = d1 * d2;
   return r;
 }
@@ -85,7 +141,7 @@ inline S clamp_tan(S u, S lo, S hi, S& d) {
 template <typename S>
 struct Geo {
   S p[3];            // camera-space centre
-  bool in_depth, ok;
+  typename Lane<S>::M in_depth, ok;
   S zs, rz, xz, yz, ux, uy, dux, duy, tx, ty;
   S J00, J02, J11, J12;
   S qn, nc, q[4];    // |quat|, max(|quat|, 1e-12), the normalised quat
@@ -94,28 +150,31 @@ struct Geo {
   S a, b, c, det, dets;
 };
 
+// (S: float or double, one Gaussian; or pvf, PVL Gaussians: m, qu, s then point to their
+// components, one vector each)
 template <typename S>
 inline void geometry(const Camera<S>& cm, const S* m, const S* qu, const S* s, Geo<S>& g) {
+  using L = Lane<S>;
   const S* R = cm.R;
   for (int i = 0; i < 3; ++i)
     g.p[i] = R[3 * i] * m[0] + R[3 * i + 1] * m[1] + R[3 * i + 2] * m[2] + cm.t[i];
   const S x = g.p[0], y = g.p[1], z = g.p[2];
-  g.in_depth = (z > cm.near) && (z < cm.far);
-  g.zs = g.in_depth ? z : S(1);
+  g.in_depth = (z > cm.near) & (z < cm.far);
+  g.zs = g.in_depth ? z : L::lit(1);
   g.xz = x / g.zs;
   g.yz = y / g.zs;
   g.ux = clamp_tan(g.xz, cm.lxn, cm.lxp, g.dux);
   g.uy = clamp_tan(g.yz, cm.lyn, cm.lyp, g.duy);
   g.tx = g.zs * g.ux;
   g.ty = g.zs * g.uy;
-  g.rz = S(1) / g.zs;
+  g.rz = L::lit(1) / g.zs;
   g.J00 = cm.fx * g.rz;
   g.J02 = -cm.fx * g.tx * g.rz * g.rz;
   g.J11 = cm.fy * g.rz;
   g.J12 = -cm.fy * g.ty * g.rz * g.rz;
 
-  g.qn = std::sqrt(qu[0] * qu[0] + qu[1] * qu[1] + qu[2] * qu[2] + qu[3] * qu[3]);
-  g.nc = std::max(g.qn, S(1e-12));
+  g.qn = psqrt(qu[0] * qu[0] + qu[1] * qu[1] + qu[2] * qu[2] + qu[3] * qu[3]);
+  g.nc = pmax(g.qn, L::lit(1e-12));
   for (int i = 0; i < 4; ++i) g.q[i] = qu[i] / g.nc;
   const S w = g.q[0], qx = g.q[1], qy = g.q[2], qz = g.q[3];
   S* r = g.rot;
@@ -152,8 +211,8 @@ inline void geometry(const Camera<S>& cm, const S* m, const S* qu, const S* s, G
   g.b = c01;
   g.c = c11 + cm.eps2d;
   g.det = g.a * g.c - g.b * g.b;
-  g.ok = g.in_depth && (g.det > 0);
-  g.dets = g.ok ? g.det : S(1);
+  g.ok = g.in_depth & (g.det > 0);
+  g.dets = g.ok ? g.det : L::lit(1);
 }
 
 // SH basis values Y_k (k < nb) towards d; derivatives dY_k/d(x, y, z) when dY is given.
@@ -280,27 +339,75 @@ void forward_impl(const Args& in, const Camera<S>& cm, std::vector<torch::Tensor
   const int deg = in.degree;
   const int nb = (deg + 1) * (deg + 1);
   const int64_t kc = in.kc;
+  int64_t first = 0;  // the Gaussians before it: by the vector path
+#if defined(__AVX2__) || defined(__AVX512F__)
+  if constexpr (std::is_same<S, float>::value) {
+    first = in.n / PVL * PVL;
+    Camera<pvf> cv;  // the camera's constants in every lane
+    {
+      const float* src = reinterpret_cast<const float*>(&cm);
+      pvf* dst = reinterpret_cast<pvf*>(&cv);
+      static_assert(sizeof(Camera<pvf>) == PVL * sizeof(Camera<float>), "lane layout");
+      for (size_t k = 0; k < sizeof(Camera<float>) / sizeof(float); ++k) dst[k] = pvf{} + src[k];
+    }
+#pragma omp parallel for schedule(static)
+    for (int64_t b = 0; b < first; b += PVL) {
+      pvf mv[3], qv[4], sv[3];
+      for (int j = 0; j < PVL; ++j) {
+        const int64_t i = b + j;
+        for (int k = 0; k < 3; ++k) mv[k][j] = means[3 * i + k];
+        for (int k = 0; k < 4; ++k) qv[k][j] = quats[4 * i + k];
+        for (int k = 0; k < 3; ++k) sv[k][j] = scales[3 * i + k];
+      }
+      Geo<pvf> g;
+      geometry(cv, mv, qv, sv, g);
+      const pvf c0 = g.c / g.dets, c1 = -g.b / g.dets, c2 = g.a / g.dets;
+      const pvf mx = g.in_depth ? cv.fx * g.xz + cv.cx : pvf{};
+      const pvf my = g.in_depth ? cv.fy * g.yz + cv.cy : pvf{};
+      const pvf mid = 0.5f * (g.a + g.c);
+      const pvf lam = mid + psqrt(pmax(mid * mid - g.det, pvf{} + 0.1f));
+      const pvf radius = pceil(3.0f * psqrt(pmax(lam, pvf{})));
+      const pvi v = g.ok & (radius > 0) & (mx + radius > 0) & (mx - radius < cv.width) &
+                    (my + radius > 0) & (my - radius < cv.height) &
+                    (radius < std::numeric_limits<float>::infinity());  // finite
+      const pvi rv = __builtin_convertvector(v ? radius : pvf{}, pvi);
+      for (int j = 0; j < PVL; ++j) {
+        const int64_t i = b + j;
+        cn[3 * i] = c0[j];
+        cn[3 * i + 1] = c1[j];
+        cn[3 * i + 2] = c2[j];
+        m2[2 * i] = mx[j];
+        m2[2 * i + 1] = my[j];
+        dp[i] = g.p[2][j];
+        vis[i] = v[j] != 0;
+        rd[i] = rv[j];
+      }
+    }
+  }
+#endif
 #pragma omp parallel for schedule(static)
   for (int64_t i = 0; i < in.n; ++i) {
     const S* m = means + 3 * i;
-    Geo<S> g;
-    geometry(cm, m, quats + 4 * i, scales + 3 * i, g);
-    cn[3 * i] = g.c / g.dets;
-    cn[3 * i + 1] = -g.b / g.dets;
-    cn[3 * i + 2] = g.a / g.dets;
-    const S mx = g.in_depth ? cm.fx * g.xz + cm.cx : S(0);
-    const S my = g.in_depth ? cm.fy * g.yz + cm.cy : S(0);
-    m2[2 * i] = mx;
-    m2[2 * i + 1] = my;
-    dp[i] = g.p[2];
-    const S mid = S(0.5) * (g.a + g.c);
-    const S lam = mid + std::sqrt(std::max(mid * mid - g.det, S(0.1)));
-    const S radius = std::ceil(S(3) * std::sqrt(std::max(lam, S(0))));
-    const bool on_image = (mx + radius > 0) && (mx - radius < cm.width)
-                          && (my + radius > 0) && (my - radius < cm.height);
-    const bool v = g.ok && (radius > 0) && on_image && std::isfinite(radius);
-    vis[i] = v;
-    rd[i] = v ? static_cast<int32_t>(radius) : 0;
+    if (i >= first) {  // (the rest: the vector path above)
+      Geo<S> g;
+      geometry(cm, m, quats + 4 * i, scales + 3 * i, g);
+      cn[3 * i] = g.c / g.dets;
+      cn[3 * i + 1] = -g.b / g.dets;
+      cn[3 * i + 2] = g.a / g.dets;
+      const S mx = g.in_depth ? cm.fx * g.xz + cm.cx : S(0);
+      const S my = g.in_depth ? cm.fy * g.yz + cm.cy : S(0);
+      m2[2 * i] = mx;
+      m2[2 * i + 1] = my;
+      dp[i] = g.p[2];
+      const S mid = S(0.5) * (g.a + g.c);
+      const S lam = mid + std::sqrt(std::max(mid * mid - g.det, S(0.1)));
+      const S radius = std::ceil(S(3) * std::sqrt(std::max(lam, S(0))));
+      const bool on_image = (mx + radius > 0) && (mx - radius < cm.width)
+                            && (my + radius > 0) && (my - radius < cm.height);
+      const bool v = g.ok && (radius > 0) && on_image && std::isfinite(radius);
+      vis[i] = v;
+      rd[i] = v ? static_cast<int32_t>(radius) : 0;
+    }
 
     S* o = rgb + 3 * i;
     if (deg < 0) {
