@@ -167,7 +167,9 @@ def test_fine_against_landmarks_refines_a_perturbed_pose(room_map, room_scene):
     # (benchmarks/trained_map_margins.py, seeds 0-5): auto 0.47-1.43 cm / 0.083-0.289 deg,
     # features 0.64-1.06 cm / 0.107-0.193 deg; with the compiled SSIM (another rounding in
     # training) auto 0.65-2.27 / 0.092-0.427, features 0.66-1.28 / 0.135-0.217; with
-    # sparse_depth_weight 0.5 auto 0.67-0.92 / 0.112-0.154, features 0.79-1.37 / 0.155-0.275. With Fine's
+    # sparse_depth_weight 0.5 auto 0.67-0.92 / 0.112-0.154, features 0.79-1.37 / 0.155-0.275; with the
+    # projection's vectorised backward auto 0.74-1.46 / 0.112-0.289, features 0.98-1.33 /
+    # 0.138-0.233. With Fine's
     # earlier radii (12, 6, 4) px, smaller than the start's ~20 px error, auto ended 2.9
     # and 3.2 cm off on two of five
     for name, e in errs.items():

@@ -60,7 +60,10 @@ def test_base_and_fine_refine_coarse(room_report):
     # 0.126-0.204, Fine 0.80-1.05 / 0.117-0.195, Base / Coarse 0.32-0.65, Fine / Coarse
     # 0.32-0.64, recall 4-6 of 6; and its 2 x 2 tile blocks (sums added per block): Coarse
     # 1.53-3.44, Base 0.92-1.26 / 0.121-0.260, Fine 0.92-1.16 / 0.113-0.220, Base / Coarse
-    # 0.29-0.82, Fine / Coarse 0.30-0.76, recall 4-6 of 6
+    # 0.29-0.82, Fine / Coarse 0.30-0.76, recall 4-6 of 6; with the projection's backward on
+    # 8 Gaussians at once (another rounding): Coarse 1.37-2.42, Base 0.84-1.29 /
+    # 0.154-0.232, Fine 0.64-1.24 / 0.110-0.233, Base / Coarse 0.41-0.69, Fine / Coarse
+    # 0.40-0.68, recall 4-6 of 6
     assert b < 3.0 and f < 3.0, (b, f)
     assert v["base"]["median_rotation_deg"] < 0.6 and v["fine"]["median_rotation_deg"] < 0.45
     # 2 cm / 2 deg recall: 4-6 of 6 on most builds, 3 of 6 on the worst of eight builds that

@@ -431,166 +431,231 @@ void forward_impl(const Args& in, const Camera<S>& cm, std::vector<torch::Tensor
   }
 }
 
+// The gradients of one Gaussian's SH colour (deg >= 0) or plain colour: writes every
+// entry of its g_colors row (allocated uninitialised) and returns in gm [3] the part of
+// d means through the SH direction.
+template <typename S>
+inline void colour_grads(const Args& in, const Camera<S>& cm, int64_t i, const S* grgb,
+                         S* g_colors, S gm[3]) {
+  const S* means = in.means.data_ptr<S>();
+  const S* colors = in.colors.data_ptr<S>();
+  const int deg = in.degree;
+  const int nb = (deg + 1) * (deg + 1);
+  const int64_t kc = in.kc;
+  gm[0] = gm[1] = gm[2] = 0;
+  S* gco = g_colors + (deg < 0 ? 3 * i : i * kc * 3);
+  const S* m = means + 3 * i;
+  if (!grgb) {
+    for (int64_t k = 0; k < (deg < 0 ? 3 : kc * 3); ++k) gco[k] = 0;
+    return;
+  }
+  const S* gr = grgb + 3 * i;
+  if (deg < 0) {
+    for (int ch = 0; ch < 3; ++ch) gco[ch] = gr[ch];
+    return;
+  }
+  S Y[16], dY[16][3];
+  Dir<S> dr;
+  if (deg == 0) {
+    Y[0] = S(C0);
+  } else {
+    direction(cm, m, dr);
+    sh_basis<S>(deg, dr.d[0], dr.d[1], dr.d[2], Y, dY);
+  }
+  const S* co = colors + i * kc * 3;
+  S gsh[3];
+  for (int ch = 0; ch < 3; ++ch) {
+    S acc = 0;
+    for (int k = 0; k < nb; ++k) acc += Y[k] * co[3 * k + ch];
+    gsh[ch] = acc + S(0.5) >= 0 ? gr[ch] : S(0);  // clamp_min passes at equality
+  }
+  for (int k = 0; k < nb; ++k)
+    for (int ch = 0; ch < 3; ++ch) gco[3 * k + ch] = gsh[ch] * Y[k];
+  for (int64_t k = 3 * nb; k < 3 * kc; ++k) gco[k] = 0;  // unused coefficients
+  if (deg > 0) {
+    S gd[3] = {0, 0, 0};
+    for (int k = 1; k < nb; ++k) {
+      const S w = gsh[0] * co[3 * k] + gsh[1] * co[3 * k + 1] + gsh[2] * co[3 * k + 2];
+      for (int j = 0; j < 3; ++j) gd[j] += w * dY[k][j];
+    }
+    // d = v / max(|v|, 1e-12)
+    S corr = 0;
+    if (dr.n >= S(1e-12))
+      corr = (gd[0] * dr.v[0] + gd[1] * dr.v[1] + gd[2] * dr.v[2]) / (dr.nc * dr.nc * dr.n);
+    for (int j = 0; j < 3; ++j) gm[j] += gd[j] / dr.nc - corr * dr.v[j];
+  }
+}
+
+// The projection's part of the backward of one Gaussian (S scalar) or of PVL of them (S =
+// pvf, one per lane): from d means2d gm2 [2] and d conics gcn [3] (each null: none) to
+// d camera-space centre gp [3] (gp[2] holding d depth on entry), d quats gq [4] and
+// d scales gs [3] (both zero on entry); g is the Gaussian's geometry(), qu and s its
+// quaternion and scales. The branches of the scalar code are selects, evaluated the same
+// way in both (unselected values are computed and dropped).
+template <typename S>
+inline void projection_grads(const Camera<S>& cm, const Geo<S>& g, const S* qu, const S* s,
+                             const S* gm2, const S* gcn, S gp[3], S gq[4], S gs[3]) {
+  using L = Lane<S>;
+  const S* R = cm.R;
+  const S zero = L::lit(0);
+  S gxz = zero, gyz = zero, gzs = zero;
+  if (gm2) {
+    gxz += g.in_depth ? cm.fx * gm2[0] : zero;
+    gyz += g.in_depth ? cm.fy * gm2[1] : zero;
+  }
+  if (gcn) {
+    const S gA = gcn[0], gB = gcn[1], gC = gcn[2];
+    // conics = (c, -b, a) / det, det = a c - b^2 (where !ok the det is the constant 1)
+    const S D = g.dets;
+    const S u = (gA * g.c - gB * g.b + gC * g.a) / (D * D);
+    const S ga = g.ok ? gC / D - u * g.c : gC;
+    const S gb = g.ok ? -gB / D + u * 2 * g.b : -gB;
+    const S gc = g.ok ? gA / D - u * g.a : gA;
+    // G2 = d cov2d (symmetric: b is the mean of the off-diagonal entries)
+    const S G00 = ga, G01 = L::lit(0.5) * gb, G11 = gc;
+    const S J[6] = {g.J00, zero, g.J02, zero, g.J11, g.J12};
+    const S* C = g.Cc;
+    const S Cf[9] = {C[0], C[1], C[2], C[1], C[3], C[4], C[2], C[4], C[5]};
+    // T = J Cc (2x3); d J = 2 G2 T
+    S T[6];
+    for (int r = 0; r < 2; ++r)
+      for (int j = 0; j < 3; ++j)
+        T[3 * r + j] = J[3 * r] * Cf[j] + J[3 * r + 1] * Cf[3 + j] + J[3 * r + 2] * Cf[6 + j];
+    const S gJ00 = 2 * (G00 * T[0] + G01 * T[3]);
+    const S gJ02 = 2 * (G00 * T[2] + G01 * T[5]);
+    const S gJ11 = 2 * (G01 * T[1] + G11 * T[4]);
+    const S gJ12 = 2 * (G01 * T[2] + G11 * T[5]);
+    // d Cc = J^T G2 J (3x3 symmetric)
+    S H[6];
+    for (int j = 0; j < 3; ++j) {
+      H[j] = G00 * J[j] + G01 * J[3 + j];
+      H[3 + j] = G01 * J[j] + G11 * J[3 + j];
+    }
+    S gC3[9];
+    for (int a = 0; a < 3; ++a)
+      for (int b = 0; b < 3; ++b) gC3[3 * a + b] = J[a] * H[b] + J[3 + a] * H[3 + b];
+    // Cc = W W^T: d W = (gC + gC^T) W;  W = R_view M, M = rot diag(s)
+    const S* W = g.Wm;
+    S gW[9];
+    for (int a = 0; a < 3; ++a)
+      for (int b = 0; b < 3; ++b) {
+        S acc = zero;
+        for (int k = 0; k < 3; ++k) acc += (gC3[3 * a + k] + gC3[3 * k + a]) * W[3 * k + b];
+        gW[3 * a + b] = acc;
+      }
+    S grot[9];
+    for (int a = 0; a < 3; ++a)
+      for (int b = 0; b < 3; ++b) {
+        const S gM = R[a] * gW[b] + R[3 + a] * gW[3 + b] + R[6 + a] * gW[6 + b];
+        grot[3 * a + b] = gM * s[b];
+        gs[b] += gM * g.rot[3 * a + b];
+      }
+    const S w = g.q[0], x = g.q[1], y = g.q[2], z = g.q[3];
+    const S* G = grot;
+    S gqh[4];
+    gqh[0] = 2 * (-z * G[1] + y * G[2] + z * G[3] - x * G[5] - y * G[6] + x * G[7]);
+    gqh[1] = 2 * (y * G[1] + z * G[2] + y * G[3] - 2 * x * G[4] - w * G[5] + z * G[6]
+                  + w * G[7] - 2 * x * G[8]);
+    gqh[2] = 2 * (-2 * y * G[0] + x * G[1] + w * G[2] + x * G[3] + z * G[5] - w * G[6]
+                  + z * G[7] - 2 * y * G[8]);
+    gqh[3] = 2 * (-2 * z * G[0] - w * G[1] + x * G[2] + w * G[3] - 2 * z * G[4]
+                  + y * G[5] + x * G[6] + y * G[7]);
+    // q / max(|q|, 1e-12)
+    const S corr = g.qn >= L::lit(1e-12)
+                       ? (gqh[0] * qu[0] + gqh[1] * qu[1] + gqh[2] * qu[2] + gqh[3] * qu[3])
+                             / (g.nc * g.nc * g.qn)
+                       : zero;
+    for (int k = 0; k < 4; ++k) gq[k] = gqh[k] / g.nc - corr * qu[k];
+    // the Jacobian: J00 = fx rz, J02 = -fx tx rz^2, J11 = fy rz, J12 = -fy ty rz^2
+    const S rz = g.rz;
+    const S grz = cm.fx * gJ00 + cm.fy * gJ11 - 2 * cm.fx * g.tx * rz * gJ02
+                  - 2 * cm.fy * g.ty * rz * gJ12;
+    const S gtx = -cm.fx * rz * rz * gJ02;
+    const S gty = -cm.fy * rz * rz * gJ12;
+    gzs += g.ux * gtx + g.uy * gty - grz / (g.zs * g.zs);  // tx = zs ux, rz = 1 / zs
+    gxz += g.zs * gtx * g.dux;
+    gyz += g.zs * gty * g.duy;
+  }
+  // xz = x / zs, yz = y / zs
+  gp[0] += gxz / g.zs;
+  gp[1] += gyz / g.zs;
+  gzs -= (gxz * g.p[0] + gyz * g.p[1]) / (g.zs * g.zs);
+  gp[2] = g.in_depth ? gp[2] + gzs : gp[2];
+}
+
 template <typename S>
 void backward_impl(const Args& in, const Camera<S>& cm, const S* gm2, const S* gcn,
                    const S* gdp, const S* grgb, std::vector<torch::Tensor>& out) {
   const S* means = in.means.data_ptr<S>();
   const S* quats = in.quats.data_ptr<S>();
   const S* scales = in.scales.data_ptr<S>();
-  const S* colors = in.colors.data_ptr<S>();
   S* g_means = out[0].data_ptr<S>();
   S* g_quats = out[1].data_ptr<S>();
   S* g_scales = out[2].data_ptr<S>();
   S* g_colors = out[3].data_ptr<S>();
-  const int deg = in.degree;
-  const int nb = (deg + 1) * (deg + 1);
-  const int64_t kc = in.kc;
   const S* R = cm.R;
+  const bool need_geo = gm2 || gcn;
+  int64_t first = 0;  // the Gaussians before it: by the vector path
+#if defined(__AVX2__) || defined(__AVX512F__)
+  if constexpr (std::is_same<S, float>::value) {
+    first = in.n / PVL * PVL;
+    Camera<pvf> cv;  // the camera's constants in every lane
+    {
+      const float* src = reinterpret_cast<const float*>(&cm);
+      pvf* dst = reinterpret_cast<pvf*>(&cv);
+      for (size_t k = 0; k < sizeof(Camera<float>) / sizeof(float); ++k) dst[k] = pvf{} + src[k];
+    }
 #pragma omp parallel for schedule(static)
-  for (int64_t i = 0; i < in.n; ++i) {
+    for (int64_t b = 0; b < first; b += PVL) {
+      pvf gmv[3], gp[3] = {}, gq[4] = {}, gs[3] = {};
+      for (int j = 0; j < PVL; ++j) {
+        float gm[3];
+        colour_grads(in, cm, b + j, grgb, g_colors, gm);
+        for (int k = 0; k < 3; ++k) gmv[k][j] = gm[k];
+        gp[2][j] = gdp ? gdp[b + j] : 0.0f;
+      }
+      if (need_geo) {
+        pvf mv[3], qv[4], sv[3], gm2v[2], gcnv[3];
+        for (int j = 0; j < PVL; ++j) {
+          const int64_t i = b + j;
+          for (int k = 0; k < 3; ++k) mv[k][j] = means[3 * i + k];
+          for (int k = 0; k < 4; ++k) qv[k][j] = quats[4 * i + k];
+          for (int k = 0; k < 3; ++k) sv[k][j] = scales[3 * i + k];
+          if (gm2)
+            for (int k = 0; k < 2; ++k) gm2v[k][j] = gm2[2 * i + k];
+          if (gcn)
+            for (int k = 0; k < 3; ++k) gcnv[k][j] = gcn[3 * i + k];
+        }
+        Geo<pvf> g;
+        geometry(cv, mv, qv, sv, g);
+        projection_grads(cv, g, qv, sv, gm2 ? gm2v : nullptr, gcn ? gcnv : nullptr, gp, gq, gs);
+      }
+      pvf gmo[3];
+      for (int k = 0; k < 3; ++k)
+        gmo[k] = gmv[k] + cv.R[k] * gp[0] + cv.R[3 + k] * gp[1] + cv.R[6 + k] * gp[2];
+      for (int j = 0; j < PVL; ++j) {
+        const int64_t i = b + j;
+        for (int k = 0; k < 3; ++k) g_means[3 * i + k] = gmo[k][j];
+        for (int k = 0; k < 4; ++k) g_quats[4 * i + k] = gq[k][j];
+        for (int k = 0; k < 3; ++k) g_scales[3 * i + k] = gs[k][j];
+      }
+    }
+  }
+#endif
+#pragma omp parallel for schedule(static)
+  for (int64_t i = first; i < in.n; ++i) {
     const S* m = means + 3 * i;
     const S* qu = quats + 4 * i;
     const S* s = scales + 3 * i;
     S gp[3] = {0, 0, gdp ? gdp[i] : S(0)};  // d camera-space centre
-    S gm[3] = {0, 0, 0};                     // d means (the SH direction's part)
+    S gm[3];                                 // d means (the SH direction's part)
     S gq[4] = {0, 0, 0, 0}, gs[3] = {0, 0, 0};
-
-    // ---- colour (every entry of g_colors written here: it is allocated uninitialised)
-    S* gco = g_colors + (deg < 0 ? 3 * i : i * kc * 3);
-    if (!grgb) {
-      for (int64_t k = 0; k < (deg < 0 ? 3 : kc * 3); ++k) gco[k] = 0;
-    } else {
-      const S* gr = grgb + 3 * i;
-      if (deg < 0) {
-        for (int ch = 0; ch < 3; ++ch) g_colors[3 * i + ch] = gr[ch];
-      } else {
-        S Y[16], dY[16][3];
-        Dir<S> dr;
-        if (deg == 0) {
-          Y[0] = S(C0);
-        } else {
-          direction(cm, m, dr);
-          sh_basis<S>(deg, dr.d[0], dr.d[1], dr.d[2], Y, dY);
-        }
-        const S* co = colors + i * kc * 3;
-        S gsh[3];
-        for (int ch = 0; ch < 3; ++ch) {
-          S acc = 0;
-          for (int k = 0; k < nb; ++k) acc += Y[k] * co[3 * k + ch];
-          gsh[ch] = acc + S(0.5) >= 0 ? gr[ch] : S(0);  // clamp_min passes at equality
-        }
-        for (int k = 0; k < nb; ++k)
-          for (int ch = 0; ch < 3; ++ch) gco[3 * k + ch] = gsh[ch] * Y[k];
-        for (int64_t k = 3 * nb; k < 3 * kc; ++k) gco[k] = 0;  // unused coefficients
-        if (deg > 0) {
-          S gd[3] = {0, 0, 0};
-          for (int k = 1; k < nb; ++k) {
-            const S w = gsh[0] * co[3 * k] + gsh[1] * co[3 * k + 1] + gsh[2] * co[3 * k + 2];
-            for (int j = 0; j < 3; ++j) gd[j] += w * dY[k][j];
-          }
-          // d = v / max(|v|, 1e-12)
-          S corr = 0;
-          if (dr.n >= S(1e-12))
-            corr = (gd[0] * dr.v[0] + gd[1] * dr.v[1] + gd[2] * dr.v[2])
-                   / (dr.nc * dr.nc * dr.n);
-          for (int j = 0; j < 3; ++j) gm[j] += gd[j] / dr.nc - corr * dr.v[j];
-        }
-      }
-    }
-
-    // ---- projection
-    const bool need_geo = gm2 || gcn;
+    colour_grads(in, cm, i, grgb, g_colors, gm);
     if (need_geo) {
       Geo<S> g;
       geometry(cm, m, qu, s, g);
-      S gxz = 0, gyz = 0, gzs = 0;
-      if (gm2 && g.in_depth) {
-        gxz += cm.fx * gm2[2 * i];
-        gyz += cm.fy * gm2[2 * i + 1];
-      }
-      if (gcn) {
-        const S gA = gcn[3 * i], gB = gcn[3 * i + 1], gC = gcn[3 * i + 2];
-        S ga, gb, gc;
-        if (g.ok) {  // conics = (c, -b, a) / det, det = a c - b^2
-          const S D = g.dets;
-          const S u = (gA * g.c - gB * g.b + gC * g.a) / (D * D);
-          ga = gC / D - u * g.c;
-          gb = -gB / D + u * 2 * g.b;
-          gc = gA / D - u * g.a;
-        } else {  // det replaced by the constant 1
-          ga = gC;
-          gb = -gB;
-          gc = gA;
-        }
-        // G2 = d cov2d (symmetric: b is the mean of the off-diagonal entries)
-        const S G00 = ga, G01 = S(0.5) * gb, G11 = gc;
-        const S J[6] = {g.J00, 0, g.J02, 0, g.J11, g.J12};
-        const S* C = g.Cc;
-        const S Cf[9] = {C[0], C[1], C[2], C[1], C[3], C[4], C[2], C[4], C[5]};
-        // T = J Cc (2x3); d J = 2 G2 T
-        S T[6];
-        for (int r = 0; r < 2; ++r)
-          for (int j = 0; j < 3; ++j)
-            T[3 * r + j] = J[3 * r] * Cf[j] + J[3 * r + 1] * Cf[3 + j] + J[3 * r + 2] * Cf[6 + j];
-        const S gJ00 = 2 * (G00 * T[0] + G01 * T[3]);
-        const S gJ02 = 2 * (G00 * T[2] + G01 * T[5]);
-        const S gJ11 = 2 * (G01 * T[1] + G11 * T[4]);
-        const S gJ12 = 2 * (G01 * T[2] + G11 * T[5]);
-        // d Cc = J^T G2 J (3x3 symmetric)
-        S H[6];
-        for (int j = 0; j < 3; ++j) {
-          H[j] = G00 * J[j] + G01 * J[3 + j];
-          H[3 + j] = G01 * J[j] + G11 * J[3 + j];
-        }
-        S gC3[9];
-        for (int a = 0; a < 3; ++a)
-          for (int b = 0; b < 3; ++b) gC3[3 * a + b] = J[a] * H[b] + J[3 + a] * H[3 + b];
-        // Cc = W W^T: d W = (gC + gC^T) W;  W = R_view M, M = rot diag(s)
-        const S* W = g.Wm;
-        S gW[9];
-        for (int a = 0; a < 3; ++a)
-          for (int b = 0; b < 3; ++b) {
-            S acc = 0;
-            for (int k = 0; k < 3; ++k) acc += (gC3[3 * a + k] + gC3[3 * k + a]) * W[3 * k + b];
-            gW[3 * a + b] = acc;
-          }
-        S grot[9];
-        for (int a = 0; a < 3; ++a)
-          for (int b = 0; b < 3; ++b) {
-            const S gM = R[a] * gW[b] + R[3 + a] * gW[3 + b] + R[6 + a] * gW[6 + b];
-            grot[3 * a + b] = gM * s[b];
-            gs[b] += gM * g.rot[3 * a + b];
-          }
-        const S w = g.q[0], x = g.q[1], y = g.q[2], z = g.q[3];
-        const S* G = grot;
-        S gqh[4];
-        gqh[0] = 2 * (-z * G[1] + y * G[2] + z * G[3] - x * G[5] - y * G[6] + x * G[7]);
-        gqh[1] = 2 * (y * G[1] + z * G[2] + y * G[3] - 2 * x * G[4] - w * G[5] + z * G[6]
-                      + w * G[7] - 2 * x * G[8]);
-        gqh[2] = 2 * (-2 * y * G[0] + x * G[1] + w * G[2] + x * G[3] + z * G[5] - w * G[6]
-                      + z * G[7] - 2 * y * G[8]);
-        gqh[3] = 2 * (-2 * z * G[0] - w * G[1] + x * G[2] + w * G[3] - 2 * z * G[4]
-                      + y * G[5] + x * G[6] + y * G[7]);
-        S corr = 0;  // q / max(|q|, 1e-12)
-        if (g.qn >= S(1e-12))
-          corr = (gqh[0] * qu[0] + gqh[1] * qu[1] + gqh[2] * qu[2] + gqh[3] * qu[3])
-                 / (g.nc * g.nc * g.qn);
-        for (int k = 0; k < 4; ++k) gq[k] = gqh[k] / g.nc - corr * qu[k];
-        // the Jacobian: J00 = fx rz, J02 = -fx tx rz^2, J11 = fy rz, J12 = -fy ty rz^2
-        const S rz = g.rz;
-        const S grz = cm.fx * gJ00 + cm.fy * gJ11 - 2 * cm.fx * g.tx * rz * gJ02
-                      - 2 * cm.fy * g.ty * rz * gJ12;
-        const S gtx = -cm.fx * rz * rz * gJ02;
-        const S gty = -cm.fy * rz * rz * gJ12;
-        gzs += g.ux * gtx + g.uy * gty - grz / (g.zs * g.zs);  // tx = zs ux, rz = 1 / zs
-        gxz += g.zs * gtx * g.dux;
-        gyz += g.zs * gty * g.duy;
-      }
-      // xz = x / zs, yz = y / zs
-      gp[0] += gxz / g.zs;
-      gp[1] += gyz / g.zs;
-      gzs -= (gxz * g.p[0] + gyz * g.p[1]) / (g.zs * g.zs);
-      if (g.in_depth) gp[2] += gzs;
+      projection_grads(cm, g, qu, s, gm2 ? gm2 + 2 * i : nullptr, gcn ? gcn + 3 * i : nullptr,
+                       gp, gq, gs);
     }
     for (int j = 0; j < 3; ++j)
       g_means[3 * i + j] = gm[j] + R[j] * gp[0] + R[3 + j] * gp[1] + R[6 + j] * gp[2];
