@@ -324,6 +324,40 @@ Args make_args(const torch::Tensor& means, const torch::Tensor& quats,
   return a;
 }
 
+#if defined(__AVX2__) || defined(__AVX512F__)
+// The camera's constants in every lane.
+inline Camera<pvf> lanes_camera(const Camera<float>& cm) {
+  static_assert(sizeof(Camera<pvf>) == PVL * sizeof(Camera<float>), "lane layout");
+  Camera<pvf> cv;
+  const float* src = reinterpret_cast<const float*>(&cm);
+  pvf* dst = reinterpret_cast<pvf*>(&cv);
+  for (size_t k = 0; k < sizeof(Camera<float>) / sizeof(float); ++k) dst[k] = pvf{} + src[k];
+  return cv;
+}
+
+// Calls fn(b) for the batches b = 0, PVL, 2 PVL, ... of whole PVL Gaussians (OpenMP over
+// the batches); returns where they end: the Gaussians from there on are the scalar path's.
+template <typename F>
+int64_t lane_batches(int64_t n, F&& fn) {
+  const int64_t end = n / PVL * PVL;
+#pragma omp parallel for schedule(static)
+  for (int64_t b = 0; b < end; b += PVL) fn(b);
+  return end;
+}
+
+// Gaussians b .. b + PVL - 1 in lanes: their means, quats and scales, one vector per
+// component.
+inline void load_lanes(const float* means, const float* quats, const float* scales, int64_t b,
+                       pvf mv[3], pvf qv[4], pvf sv[3]) {
+  for (int j = 0; j < PVL; ++j) {
+    const int64_t i = b + j;
+    for (int k = 0; k < 3; ++k) mv[k][j] = means[3 * i + k];
+    for (int k = 0; k < 4; ++k) qv[k][j] = quats[4 * i + k];
+    for (int k = 0; k < 3; ++k) sv[k][j] = scales[3 * i + k];
+  }
+}
+#endif
+
 template <typename S>
 void forward_impl(const Args& in, const Camera<S>& cm, std::vector<torch::Tensor>& out) {
   const S* means = in.means.data_ptr<S>();
@@ -342,23 +376,10 @@ void forward_impl(const Args& in, const Camera<S>& cm, std::vector<torch::Tensor
   int64_t first = 0;  // the Gaussians before it: by the vector path
 #if defined(__AVX2__) || defined(__AVX512F__)
   if constexpr (std::is_same<S, float>::value) {
-    first = in.n / PVL * PVL;
-    Camera<pvf> cv;  // the camera's constants in every lane
-    {
-      const float* src = reinterpret_cast<const float*>(&cm);
-      pvf* dst = reinterpret_cast<pvf*>(&cv);
-      static_assert(sizeof(Camera<pvf>) == PVL * sizeof(Camera<float>), "lane layout");
-      for (size_t k = 0; k < sizeof(Camera<float>) / sizeof(float); ++k) dst[k] = pvf{} + src[k];
-    }
-#pragma omp parallel for schedule(static)
-    for (int64_t b = 0; b < first; b += PVL) {
+    const Camera<pvf> cv = lanes_camera(cm);
+    first = lane_batches(in.n, [&](int64_t b) {
       pvf mv[3], qv[4], sv[3];
-      for (int j = 0; j < PVL; ++j) {
-        const int64_t i = b + j;
-        for (int k = 0; k < 3; ++k) mv[k][j] = means[3 * i + k];
-        for (int k = 0; k < 4; ++k) qv[k][j] = quats[4 * i + k];
-        for (int k = 0; k < 3; ++k) sv[k][j] = scales[3 * i + k];
-      }
+      load_lanes(means, quats, scales, b, mv, qv, sv);
       Geo<pvf> g;
       geometry(cv, mv, qv, sv, g);
       const pvf c0 = g.c / g.dets, c1 = -g.b / g.dets, c2 = g.a / g.dets;
@@ -382,7 +403,7 @@ void forward_impl(const Args& in, const Camera<S>& cm, std::vector<torch::Tensor
         vis[i] = v[j] != 0;
         rd[i] = rv[j];
       }
-    }
+    });
   }
 #endif
 #pragma omp parallel for schedule(static)
@@ -598,15 +619,8 @@ void backward_impl(const Args& in, const Camera<S>& cm, const S* gm2, const S* g
   int64_t first = 0;  // the Gaussians before it: by the vector path
 #if defined(__AVX2__) || defined(__AVX512F__)
   if constexpr (std::is_same<S, float>::value) {
-    first = in.n / PVL * PVL;
-    Camera<pvf> cv;  // the camera's constants in every lane
-    {
-      const float* src = reinterpret_cast<const float*>(&cm);
-      pvf* dst = reinterpret_cast<pvf*>(&cv);
-      for (size_t k = 0; k < sizeof(Camera<float>) / sizeof(float); ++k) dst[k] = pvf{} + src[k];
-    }
-#pragma omp parallel for schedule(static)
-    for (int64_t b = 0; b < first; b += PVL) {
+    const Camera<pvf> cv = lanes_camera(cm);
+    first = lane_batches(in.n, [&](int64_t b) {
       pvf gmv[3], gp[3] = {}, gq[4] = {}, gs[3] = {};
       for (int j = 0; j < PVL; ++j) {
         float gm[3];
@@ -616,11 +630,9 @@ void backward_impl(const Args& in, const Camera<S>& cm, const S* gm2, const S* g
       }
       if (need_geo) {
         pvf mv[3], qv[4], sv[3], gm2v[2], gcnv[3];
+        load_lanes(means, quats, scales, b, mv, qv, sv);
         for (int j = 0; j < PVL; ++j) {
           const int64_t i = b + j;
-          for (int k = 0; k < 3; ++k) mv[k][j] = means[3 * i + k];
-          for (int k = 0; k < 4; ++k) qv[k][j] = quats[4 * i + k];
-          for (int k = 0; k < 3; ++k) sv[k][j] = scales[3 * i + k];
           if (gm2)
             for (int k = 0; k < 2; ++k) gm2v[k][j] = gm2[2 * i + k];
           if (gcn)
@@ -639,7 +651,7 @@ void backward_impl(const Args& in, const Camera<S>& cm, const S* gm2, const S* g
         for (int k = 0; k < 4; ++k) g_quats[4 * i + k] = gq[k][j];
         for (int k = 0; k < 3; ++k) g_scales[3 * i + k] = gs[k][j];
       }
-    }
+    });
   }
 #endif
 #pragma omp parallel for schedule(static)
