@@ -1099,9 +1099,12 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
     const S* v = tl.base[l];
     S g[SBP];
     if (dense) {
-      if constexpr (blocked)
-        std::copy(dots.data() + size_t(r) * SBP, dots.data() + size_t(r + 1) * SBP, g);
-      else
+      if constexpr (blocked) {
+        // in whole vectors: g is read back as vectors, and a vector load from narrower
+        // stores is not forwarded (std::copy's 16-byte moves stalled each row's loads)
+        for (int k = 0; k < NV; ++k)
+          storeN(g + k * VL, loadN(dots.data() + size_t(r) * SBP + k * VL));
+      } else
         feature_dots<S, DC>(tl.feat[l], lg.gt.data(), D, g);
     } else {  // few feature lanes (a feature subset): per contributing lane
       std::fill(g, g + SBP, S(0));
