@@ -27,9 +27,11 @@ namespace gsplatloc_project {
 // The forward's geometry runs on PVL Gaussians at once in float (GCC/Clang vector
 // extensions, one Gaussian per lane) where the machine has AVX2 / AVX-512: one Gaussian's
 // chain of divisions and square roots is long and latency-bound, the lanes run it side by
-// side. geometry() and clamp_tan() below are written once for both (Lane<S>: the type of
-// a comparison and of a literal); the operations per Gaussian are the same, IEEE-exact
-// (no contraction in ISO C++), so both give the same bits.
+// side. geometry(), clamp_tan(), screen() and projection_grads() below are written once for
+// both (Lane<S>: the type of a comparison and of a literal), with the same operations per
+// Gaussian. The forward's outputs come out the same bit for bit (measured: torch.equal);
+// the backward's gradients differ at float rounding, as GCC fuses multiply-adds (C++
+// defaults to -ffp-contract=fast) differently in the vector code.
 #if defined(__AVX512F__)
 constexpr int PVL = 16;
 #elif defined(__AVX2__)
@@ -49,6 +51,8 @@ struct Lane {
 };
 template <typename S>
 inline S psqrt(S x) { return std::sqrt(x); }
+template <typename S>
+inline S pceil(S x) { return std::ceil(x); }
 template <typename S>
 inline S pmax(S a, S b) { return (a < b) ? b : a; }  // std::max(a, b)
 #if defined(__AVX2__) || defined(__AVX512F__)
@@ -213,6 +217,34 @@ inline void geometry(const Camera<S>& cm, const S* m, const S* qu, const S* s, G
   g.det = g.a * g.c - g.b * g.b;
   g.ok = g.in_depth & (g.det > 0);
   g.dets = g.ok ? g.det : L::lit(1);
+}
+
+// What the forward outputs of one Gaussian's geometry (or PVL of them): the conic, the
+// pixel centre (0 outside (near, far)), the radius (3 sigma of the major eigenvalue, the 0.1
+// clamp) and whether it is drawn (ok, radius > 0 and finite, the square on the image).
+template <typename S>
+struct Screen {
+  S c0, c1, c2, mx, my, radius;
+  typename Lane<S>::M v;
+};
+
+template <typename S>
+inline Screen<S> screen(const Camera<S>& cm, const Geo<S>& g) {
+  using L = Lane<S>;
+  Screen<S> o;
+  o.c0 = g.c / g.dets;
+  o.c1 = -g.b / g.dets;
+  o.c2 = g.a / g.dets;
+  o.mx = g.in_depth ? cm.fx * g.xz + cm.cx : L::lit(0);
+  o.my = g.in_depth ? cm.fy * g.yz + cm.cy : L::lit(0);
+  const S mid = L::lit(0.5) * (g.a + g.c);
+  const S lam = mid + psqrt(pmax(mid * mid - g.det, L::lit(0.1)));
+  o.radius = pceil(L::lit(3) * psqrt(pmax(lam, L::lit(0))));
+  // (radius < inf: finite, as radius is >= 0 or NaN)
+  o.v = g.ok & (o.radius > 0) & (o.mx + o.radius > 0) & (o.mx - o.radius < cm.width) &
+        (o.my + o.radius > 0) & (o.my - o.radius < cm.height) &
+        (o.radius < L::lit(std::numeric_limits<double>::infinity()));
+  return o;
 }
 
 // SH basis values Y_k (k < nb) towards d; derivatives dY_k/d(x, y, z) when dY is given.
@@ -382,25 +414,17 @@ void forward_impl(const Args& in, const Camera<S>& cm, std::vector<torch::Tensor
       load_lanes(means, quats, scales, b, mv, qv, sv);
       Geo<pvf> g;
       geometry(cv, mv, qv, sv, g);
-      const pvf c0 = g.c / g.dets, c1 = -g.b / g.dets, c2 = g.a / g.dets;
-      const pvf mx = g.in_depth ? cv.fx * g.xz + cv.cx : pvf{};
-      const pvf my = g.in_depth ? cv.fy * g.yz + cv.cy : pvf{};
-      const pvf mid = 0.5f * (g.a + g.c);
-      const pvf lam = mid + psqrt(pmax(mid * mid - g.det, pvf{} + 0.1f));
-      const pvf radius = pceil(3.0f * psqrt(pmax(lam, pvf{})));
-      const pvi v = g.ok & (radius > 0) & (mx + radius > 0) & (mx - radius < cv.width) &
-                    (my + radius > 0) & (my - radius < cv.height) &
-                    (radius < std::numeric_limits<float>::infinity());  // finite
-      const pvi rv = __builtin_convertvector(v ? radius : pvf{}, pvi);
+      const Screen<pvf> o = screen(cv, g);
+      const pvi rv = __builtin_convertvector(o.v ? o.radius : pvf{}, pvi);
       for (int j = 0; j < PVL; ++j) {
         const int64_t i = b + j;
-        cn[3 * i] = c0[j];
-        cn[3 * i + 1] = c1[j];
-        cn[3 * i + 2] = c2[j];
-        m2[2 * i] = mx[j];
-        m2[2 * i + 1] = my[j];
+        cn[3 * i] = o.c0[j];
+        cn[3 * i + 1] = o.c1[j];
+        cn[3 * i + 2] = o.c2[j];
+        m2[2 * i] = o.mx[j];
+        m2[2 * i + 1] = o.my[j];
         dp[i] = g.p[2][j];
-        vis[i] = v[j] != 0;
+        vis[i] = o.v[j] != 0;
         rd[i] = rv[j];
       }
     });
@@ -412,22 +436,15 @@ void forward_impl(const Args& in, const Camera<S>& cm, std::vector<torch::Tensor
     if (i >= first) {  // (the rest: the vector path above)
       Geo<S> g;
       geometry(cm, m, quats + 4 * i, scales + 3 * i, g);
-      cn[3 * i] = g.c / g.dets;
-      cn[3 * i + 1] = -g.b / g.dets;
-      cn[3 * i + 2] = g.a / g.dets;
-      const S mx = g.in_depth ? cm.fx * g.xz + cm.cx : S(0);
-      const S my = g.in_depth ? cm.fy * g.yz + cm.cy : S(0);
-      m2[2 * i] = mx;
-      m2[2 * i + 1] = my;
+      const Screen<S> o = screen(cm, g);
+      cn[3 * i] = o.c0;
+      cn[3 * i + 1] = o.c1;
+      cn[3 * i + 2] = o.c2;
+      m2[2 * i] = o.mx;
+      m2[2 * i + 1] = o.my;
       dp[i] = g.p[2];
-      const S mid = S(0.5) * (g.a + g.c);
-      const S lam = mid + std::sqrt(std::max(mid * mid - g.det, S(0.1)));
-      const S radius = std::ceil(S(3) * std::sqrt(std::max(lam, S(0))));
-      const bool on_image = (mx + radius > 0) && (mx - radius < cm.width)
-                            && (my + radius > 0) && (my - radius < cm.height);
-      const bool v = g.ok && (radius > 0) && on_image && std::isfinite(radius);
-      vis[i] = v;
-      rd[i] = v ? static_cast<int32_t>(radius) : 0;
+      vis[i] = o.v;
+      rd[i] = o.v ? static_cast<int32_t>(o.radius) : 0;
     }
 
     S* o = rgb + 3 * i;
