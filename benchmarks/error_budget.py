@@ -85,13 +85,18 @@ def coarse_precision(loc: Localizer, img: np.ndarray, frame) -> dict:
     return out
 
 
-def depth_error(loc: Localizer, scene, frame) -> tuple[float | None, float | None]:
+def gt_render(loc: Localizer, frame):
+    """(camera at the localizer's max_side, the map's render there at ``frame``'s
+    ground-truth pose): what depth_error and render_psnr compare."""
+    cam = frame.camera.with_max_side(loc.config.max_side)
+    return cam, loc._render(frame.R, frame.t, cam.K, cam.width, cam.height, features=False)
+
+
+def depth_error(scene, frame, cam, out) -> tuple[float | None, float | None]:
     """Median absolute and median signed relative error of the rendered depth at the
     scene's points seen by ``frame`` (None, None where fewer than 10 are seen)."""
     if scene.points is None or len(scene.points) == 0:
         return None, None
-    cam = frame.camera.with_max_side(loc.config.max_side)
-    out = loc._render(frame.R, frame.t, cam.K, cam.width, cam.height, features=False)
     Xc = scene.points @ frame.R.T + frame.t
     z = Xc[:, 2]
     uv = (Xc @ cam.K.T)[:, :2] / np.maximum(z, 1e-9)[:, None]
@@ -108,13 +113,11 @@ def depth_error(loc: Localizer, scene, frame) -> tuple[float | None, float | Non
     return float(np.median(np.abs(rel))), float(np.median(rel))
 
 
-def render_psnr(loc: Localizer, frame) -> tuple[float, float]:
-    """(PSNR, aligned PSNR) in dB of the map's render at ``frame``'s ground-truth pose
-    against its image, at the localizer's max_side (what the build reports for its
-    query views, computed here for any map: also one built with the queries in it)."""
-    cam = frame.camera.with_max_side(loc.config.max_side)
-    out = loc._render(frame.R, frame.t, cam.K, cam.width, cam.height, features=False)
-    img = frame.with_max_side(loc.config.max_side).load_image()
+def render_psnr(frame, cam, out) -> tuple[float, float]:
+    """(PSNR, aligned PSNR) in dB of the map's render ``out`` at ``frame``'s ground-truth
+    pose against its image at ``cam``'s size (what the build reports for its query views,
+    computed here for any map: also one built with the queries in it)."""
+    img = frame.with_max_side(max(cam.width, cam.height)).load_image()
     image = torch.from_numpy(img).to(out.rgb).reshape(-1, 3) / 255.0
     return psnr_and_aligned(out.rgb.clamp(0, 1).reshape(-1, 3), image)
 
@@ -177,8 +180,9 @@ def main(argv=None) -> int:
         row["fine_from_gt"] = refine_from(loc, img, f, f.R, f.t, "fine")
         row["base_from_perturbed"] = refine_from(loc, img, f, *perturbed(f, args.perturb_cm, args.perturb_deg, rng),
                                                  "base")
-        row["depth_rel_error"], row["depth_signed_error"] = depth_error(loc, scene, f)
-        row["psnr"], row["psnr_aligned"] = render_psnr(loc, f)
+        cam, out = gt_render(loc, f)
+        row["depth_rel_error"], row["depth_signed_error"] = depth_error(scene, f, cam, out)
+        row["psnr"], row["psnr_aligned"] = render_psnr(f, cam, out)
         rows.append(row)
     line = {"scene": scene.name, "map": str(map_dir), "num_gaussians": len(gm),
             "num_landmarks": len(gm.landmarks) if gm.landmarks is not None else 0, "build_s": build_s,

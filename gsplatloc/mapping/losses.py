@@ -38,6 +38,7 @@ def psnr_and_aligned(render: Tensor, image: Tensor) -> tuple[float, float]:
     mse = float(((a - b) ** 2).mean())
     return -10.0 * math.log10(max(mse, 1e-10)), -10.0 * math.log10(max(aligned_mse(a, b), 1e-10))
 
+
 _C1 = 0.01 ** 2
 _C2 = 0.03 ** 2
 _EPS = 1e-12
