@@ -413,17 +413,23 @@ def test_gradcheck_compiled_function(built):
 
 
 def test_thread_count_invariance(built):
-    scene = make_scene(500, 64, 48, seed=12, D=64)
+    # outputs and gradients bit for bit the same for any thread count: the backward sums
+    # per block and merges in block order (blocks dealt dynamically: 3 threads on this
+    # machine's 2 cores deal them unevenly)
+    scene = make_scene(1500, 160, 96, seed=12, D=64)
     before = torch.get_num_threads()
     try:
-        torch.set_num_threads(1)
-        a, ga = _render(scene, "cpp"), _grads(scene, "cpp")
-        torch.set_num_threads(2)
-        b, gb = _render(scene, "cpp"), _grads(scene, "cpp")
+        runs = []
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            runs.append((_render(scene, "cpp"), _grads(scene, "cpp")))
     finally:
         torch.set_num_threads(before)
-    _assert_same_outputs(a, b, 0.0)
-    _assert_same_grads(ga, gb, 1e-12)
+    (a, ga), rest = runs[0], runs[1:]
+    for b, gb in rest:
+        _assert_same_outputs(a, b, 0.0)
+        for k in ga:
+            assert torch.equal(ga[k], gb[k]), k
 
 
 # --------------------------------------------------------------------------- projection

@@ -18,10 +18,10 @@
 // (float: the dots and the feature-gradient sums of all of a sub-block's rows computed
 // first, as register-blocked products: row_dots_f, row_feature_grads_f64).
 //
-// Threads: OpenMP over blocks of 2 x 2 tiles. The backward pass accumulates per block into
-// a block-local buffer, then into a per-thread buffer indexed by rank (position in the
-// depth order), reduced at the end in thread order: no atomics, and with blocks dealt
-// round-robin (static schedule) the gradients are deterministic for a given thread count.
+// Threads: OpenMP over blocks of 2 x 2 tiles, dealt dynamically. The backward pass
+// accumulates per block into a block-local buffer, stored per block, and the blocks' sums
+// are added per Gaussian in block order at the end: no atomics, and the gradients are the
+// same, bit for bit, for any thread count and schedule.
 #include <torch/types.h>
 
 #include <omp.h>
@@ -1160,48 +1160,36 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
   }
 }
 
-// Gradient sums of one backward pass, each thread its own: rank-indexed rows of the NG +
-// NB parameter sums (`small` [threads, M, NG + NB]); the D feature sums of thread 0 go
-// straight into d feat_vals (rows by Gaussian), those of thread k > 0 into rank-indexed
-// rows (`featbuf` [threads - 1, M, D]). Each thread zeroes its own part. Returns the
-// team size.
+// Gradient sums of one backward pass, by block: block b's rows (one per Gaussian it
+// lists: the NG + NB parameter sums and the D feature sums, `a.stride` values) go to rows
+// [start[b], start[b] + count[b]) of `sums`, their ranks to the same entries of `rank`
+// (start: prefix sums of the blocks' list lengths, a bound on their row counts). The
+// blocks are dealt dynamically (balanced, and a thread that the system deschedules holds
+// the others up less); merge_block_sums adds them per Gaussian in block order, so the
+// gradients do not depend on the thread count or the schedule.
 template <typename S, int DC>
-int backward_tiles(const Packed<S>* p, int64_t m, const int32_t* offsets, const int32_t* ranks,
-                   const Grid& gr, const BwdArgs<S>& a, S* small, S* featbuf, S* dfeat,
-                   int64_t n_all) {
-  constexpr int NS = NG + NB;
-  const int D = a.D;
-  int team = 1;
+void backward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ranks,
+                    const Grid& gr, const BwdArgs<S>& a, const int64_t* start, S* sums,
+                    int32_t* rank, int32_t* count) {
+  const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
 #pragma omp parallel
   {
-    const int tid = omp_get_thread_num();
-    if (tid == 0) team = omp_get_num_threads();
-    S* sm = small + int64_t(tid) * m * NS;
-    std::memset(sm, 0, size_t(m) * NS * sizeof(S));
-    S* fb = nullptr;
-    if (D > 0 && tid == 0) std::memset(dfeat, 0, size_t(n_all) * D * sizeof(S));
-    if (D > 0 && tid > 0) {
-      fb = featbuf + int64_t(tid - 1) * m * D;
-      std::memset(fb, 0, size_t(m) * D * sizeof(S));
-    }
-    auto feat_row = [&](int32_t r) { return fb ? fb + int64_t(r) * D : dfeat + a.order[r] * D; };
     TileLists<S> tl;
     Rows<S> rw;
     LaneGrads<S> lg;
     std::vector<S> local, dots;
     // blocks of SPAN x SPAN tiles, gathered once as in the forward (TileLists::build_block):
-    // a Gaussian listed in several of the block's tiles is copied, and its sums are added
-    // to the per-thread buffers, once per block instead of once per tile
-    const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
-#pragma omp for schedule(static, 1)  // deterministic for a given thread count
+    // a Gaussian listed in several of the block's tiles is copied, and its sums leave the
+    // block, once per block instead of once per tile
+#pragma omp for schedule(dynamic, 1)
     for (int blk = 0; blk < bx * by; ++blk) {
       const int32_t* lists[SPAN * SPAN];
       int lens[SPAN * SPAN], tx0, ty0;
+      count[blk] = 0;
       if (block_lists(blk, bx, offsets, ranks, gr, lists, lens, tx0, ty0) == 0) continue;
-      tl.build_block(p, lists, lens, a.order, a.base_vals, a.feat_vals, D, tx0, ty0);
+      tl.build_block(p, lists, lens, a.order, a.base_vals, a.feat_vals, a.D, tx0, ty0);
       const int n = int(tl.g.size());
-      const int32_t* rk = tl.uniq.data();  // row l of the block: rank rk[l]
-      local.assign(int64_t(n) * a.stride, S(0));
+      local.assign(int64_t(n) * a.stride, S(0));  // (small: stays in the cache)
       for_sub_blocks(tx0, ty0, gr, [&](int s, int x0, int y0) {
         const Lanes<S> ln(x0, y0, gr);
         sub_block_rows(tl, tl.sub[s], ln, rw);
@@ -1209,25 +1197,63 @@ int backward_tiles(const Packed<S>* p, int64_t m, const int32_t* offsets, const 
         lg.load(ln, a);
         backward_sub_block<S, DC>(tl, rw, ln, lg, a, local.data(), dots);
       });
-      for (int l = 0; l < n; ++l) {
-        if (l + 4 < n) {  // scattered ranks: prefetch the destination rows
-          __builtin_prefetch(sm + int64_t(rk[l + 4]) * NS, 1);
-          if (D > 0) {
-            const char* nx = reinterpret_cast<const char*>(feat_row(rk[l + 4]));
-            for (size_t o = 0; o < D * sizeof(S); o += 64) __builtin_prefetch(nx + o, 1);
-          }
-        }
-        const S* src = local.data() + int64_t(l) * a.stride;
-        S* dst = sm + int64_t(rk[l]) * NS;
-        for (int j = 0; j < NS; ++j) dst[j] += src[j];
-        if (D == 0) continue;
-        S* df = feat_row(rk[l]);
-#pragma omp simd
-        for (int d = 0; d < D; ++d) df[d] += src[NS + d];
-      }
+      std::copy(local.begin(), local.end(), sums + start[blk] * a.stride);
+      std::copy(tl.uniq.data(), tl.uniq.data() + n, rank + start[blk]);
+      count[blk] = n;
     }
   }
-  return team;
+}
+
+// The blocks' sums (backward_tiles) added per Gaussian in block order into the gradients
+// d means2d, d conics, d opacities (from d log o), d base_vals and d feat_vals (rows by
+// Gaussian; those of Gaussians not in `order`, whose rows no block wrote, zeroed here).
+template <typename S>
+void merge_block_sums(const Packed<S>* p, const int64_t* order, int64_t m, int64_t n_all,
+                      int nblk, const int64_t* start, const S* sums, const int32_t* rank,
+                      const int32_t* count, int D, S* dm, S* dcn, S* dop, S* dbase, S* dfeat) {
+  constexpr int NS = NG + NB;
+  const int stride = NS + D;
+  // entries of each rank in block order (a counting sort of the blocks' rows by rank)
+  std::vector<int32_t> first(m + 1, 0);
+  for (int b = 0; b < nblk; ++b)
+    for (int i = 0; i < count[b]; ++i) ++first[rank[start[b] + i] + 1];
+  for (int64_t r = 0; r < m; ++r) first[r + 1] += first[r];
+  std::vector<int64_t> entry(first[m]);
+  {
+    std::vector<int32_t> pos(first.begin(), first.end() - 1);
+    for (int b = 0; b < nblk; ++b)
+      for (int i = 0; i < count[b]; ++i) {
+        const int64_t e = start[b] + i;
+        entry[pos[rank[e]]++] = e;
+      }
+  }
+  if (D > 0 && m < n_all) {  // rows of the Gaussians not listed
+    std::vector<uint8_t> listed(n_all, 0);
+    for (int64_t r = 0; r < m; ++r) listed[order[r]] = 1;
+#pragma omp parallel for schedule(static)
+    for (int64_t g = 0; g < n_all; ++g)
+      if (!listed[g]) std::fill(dfeat + g * D, dfeat + (g + 1) * D, S(0));
+  }
+#pragma omp parallel for schedule(static)
+  for (int64_t r = 0; r < m; ++r) {
+    const int64_t g = order[r];
+    S row[NS];
+    for (int j = 0; j < NS; ++j) row[j] = 0;
+    S* df = dfeat + int64_t(D) * g;
+    if (D > 0) std::fill(df, df + D, S(0));
+    for (int32_t k = first[r]; k < first[r + 1]; ++k) {
+      if (k + 2 < first[r + 1]) __builtin_prefetch(sums + entry[k + 2] * stride);
+      const S* src = sums + entry[k] * stride;
+      for (int j = 0; j < NS; ++j) row[j] += src[j];
+#pragma omp simd
+      for (int d = 0; d < D; ++d) df[d] += src[NS + d];
+    }
+    dm[2 * g] = row[0];
+    dm[2 * g + 1] = row[1];
+    for (int j = 0; j < 3; ++j) dcn[3 * g + j] = row[2 + j];
+    dop[g] = row[5] / std::max(p[r].o, S(ALPHA_MIN));
+    for (int j = 0; j < NB; ++j) dbase[NB * g + j] = row[NG + j];
+  }
 }
 
 // Large outputs (a 640x480x64 float feature image is 79 MB) from a small pool of reused
@@ -1422,47 +1448,28 @@ void run_backward(const Inputs& in, const Grid& gr, const torch::Tensor& g_base,
                in.pixel_slot.numel() ? in.pixel_slot.data_ptr<int32_t>() : nullptr,
                g_base.data_ptr<S>(), g_feat.numel() ? g_feat.data_ptr<S>() : nullptr, D,
                NG + NB + D};
-  constexpr int NS = NG + NB;
   const int64_t m = bn.m;
-  const int nt = omp_get_max_threads();
+  const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
+  const int nblk = bx * by;
+  // block b's rows start at the sum of the list lengths of the blocks before it
+  std::vector<int64_t> start(nblk + 1, 0);
+  {
+    const int32_t* lists[SPAN * SPAN];
+    int lens[SPAN * SPAN], tx0, ty0;
+    for (int b = 0; b < nblk; ++b)
+      start[b + 1] = start[b] + block_lists(b, bx, bn.off(), bn.rk(), gr, lists, lens, tx0, ty0);
+  }
   auto opt = in.means2d.options();
   // large and reused call after call: from the block pool (no page faults)
-  torch::Tensor small = pooled_empty({nt, m, NS}, opt);
-  torch::Tensor featbuf = pooled_empty({D > 0 ? nt - 1 : 0, m, D}, opt);
-  S* dfeat = out[4].data_ptr<S>();
-  const int team = backward_tiles<S, DC>(bn.p(), m, bn.off(), bn.rk(), gr, a, small.data_ptr<S>(),
-                                         featbuf.data_ptr<S>(), dfeat, in.feat_vals.size(0));
-  const int64_t* order = in.order.data_ptr<int64_t>();
-  const Packed<S>* p = bn.p();
-  const S* sm = small.data_ptr<S>();
-  const S* fb = featbuf.data_ptr<S>();
-  S* dm = out[0].data_ptr<S>();
-  S* dcn = out[1].data_ptr<S>();
-  S* dop = out[2].data_ptr<S>();
-  S* dbase = out[3].data_ptr<S>();
-#pragma omp parallel for schedule(static)
-  for (int64_t r = 0; r < m; ++r) {
-    const int64_t g = order[r];
-    S row[NS];
-    for (int j = 0; j < NS; ++j) row[j] = 0;
-    for (int t = 0; t < team; ++t) {
-      const S* src = sm + (int64_t(t) * m + r) * NS;
-      for (int j = 0; j < NS; ++j) row[j] += src[j];
-    }
-    if (D > 0) {  // thread 0's sums are in place; add the others' in thread order
-      S* df = dfeat + int64_t(D) * g;
-      for (int t = 1; t < team; ++t) {
-        const S* src = fb + (int64_t(t - 1) * m + r) * D;
-#pragma omp simd
-        for (int d = 0; d < D; ++d) df[d] += src[d];
-      }
-    }
-    dm[2 * g] = row[0];
-    dm[2 * g + 1] = row[1];
-    for (int j = 0; j < 3; ++j) dcn[3 * g + j] = row[2 + j];
-    dop[g] = row[5] / std::max(p[r].o, S(ALPHA_MIN));
-    for (int j = 0; j < NB; ++j) dbase[NB * g + j] = row[NG + j];
-  }
+  torch::Tensor sums = pooled_empty({start[nblk], a.stride}, opt);
+  torch::Tensor rank = pooled_empty({start[nblk]}, opt.dtype(torch::kInt32));
+  std::vector<int32_t> count(nblk);
+  backward_tiles<S, DC>(bn.p(), bn.off(), bn.rk(), gr, a, start.data(), sums.data_ptr<S>(),
+                        rank.data_ptr<int32_t>(), count.data());
+  merge_block_sums<S>(bn.p(), in.order.data_ptr<int64_t>(), m, in.feat_vals.size(0), nblk,
+                      start.data(), sums.data_ptr<S>(), rank.data_ptr<int32_t>(), count.data(),
+                      D, out[0].data_ptr<S>(), out[1].data_ptr<S>(), out[2].data_ptr<S>(),
+                      out[3].data_ptr<S>(), out[4].data_ptr<S>());
 }
 
 // Backward. tensors as forward; g_base [H*W,5]; g_feat [feat_rows, D] or empty; saved:
@@ -1479,7 +1486,7 @@ std::vector<torch::Tensor> backward(const std::vector<torch::Tensor>& tensors, i
   if (g_feat.numel()) check(g_feat, "g_feat", in.means2d.scalar_type());
   auto zeros_like = [](const torch::Tensor& t) { return pooled_zeros(t.sizes(), t.options()); };
   const bool any = in.order.numel() > 0;
-  // d feat_vals: zeroed inside the pass (in parallel) when there is one
+  // d feat_vals: every row written by merge_block_sums when there is a pass
   std::vector<torch::Tensor> out{zeros_like(in.means2d), zeros_like(in.conics),
                                  zeros_like(in.opac), zeros_like(in.base_vals),
                                  any ? pooled_empty(in.feat_vals.sizes(), in.feat_vals.options())
