@@ -169,7 +169,8 @@ def test_fine_against_landmarks_refines_a_perturbed_pose(room_map, room_scene):
     # training) auto 0.65-2.27 / 0.092-0.427, features 0.66-1.28 / 0.135-0.217; with
     # sparse_depth_weight 0.5 auto 0.67-0.92 / 0.112-0.154, features 0.79-1.37 / 0.155-0.275; with the
     # projection's vectorised backward auto 0.74-1.46 / 0.112-0.289, features 0.98-1.33 /
-    # 0.138-0.233. With Fine's
+    # 0.138-0.233; with the backward's sums merged in block order (seeds 0-7) auto 0.79-1.45
+    # / 0.123-0.284, features 0.80-1.46 / 0.125-0.332. With Fine's
     # earlier radii (12, 6, 4) px, smaller than the start's ~20 px error, auto ended 2.9
     # and 3.2 cm off on two of five
     for name, e in errs.items():

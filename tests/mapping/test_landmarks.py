@@ -110,7 +110,9 @@ def test_coarse_with_landmarks_recovers_the_poses(room_map, room_scene, landmark
     # feature dots of the compiled backward landmarks 1.7-3.2 cm / 0.26-0.58 deg, Gaussians
     # 5.2-10.0 cm, ratio 0.19-0.38; with its 2 x 2 tile blocks 1.5-3.4 cm / 0.34-0.58 deg,
     # Gaussians 6.3-10.6 cm, ratio 0.18-0.48; with the projection's vectorised backward
-    # 1.4-2.4 cm / 0.24-0.47 deg, Gaussians 6.6-11.6 cm, ratio 0.14-0.30. On this
+    # 1.4-2.4 cm / 0.24-0.47 deg, Gaussians 6.6-11.6 cm, ratio 0.14-0.30; with the
+    # backward's sums merged in block order (seeds 0-7) 1.0-3.7 cm / 0.20-0.69 deg, Gaussians
+    # 6.5-10.7 cm, ratio 0.12-0.44. On this
     # map the two are close and each seed draws its own (their gain is on the real scenes,
     # README), so this checks that the landmarks localize at the Gaussians' level, not that
     # they beat them here.

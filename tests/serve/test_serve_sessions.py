@@ -46,7 +46,9 @@ def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, wal
     # the worst 0.8-1.7 cm / 0.11-0.30 deg, the jump 0.8-2.4 cm; with its 2 x 2 tile blocks
     # the median 0.5-1.0 cm / 0.05-0.15 deg, the worst 1.0-1.7 cm / 0.17-0.30 deg, the jump
     # 0.8-2.0 cm; with the projection's vectorised backward the median 0.6-1.0 cm /
-    # 0.09-0.16 deg, the worst 1.2-1.6 cm / 0.24-0.28 deg
+    # 0.09-0.16 deg, the worst 1.2-1.6 cm / 0.24-0.28 deg; with the backward's sums merged
+    # in block order (seeds 0-7) the median 0.6-1.0 cm / 0.10-0.16 deg, the worst 1.2-1.9 cm
+    # / 0.22-0.33 deg, the jump 0.8-1.9 cm
     assert np.median([e[0] for e in errs]) < 0.02 and np.median([e[1] for e in errs]) < 0.4, errs
     assert all(dt < 0.08 and dr < 2.0 for dt, dr in errs), errs
     first = _post(client, frames[0][0], K, session="walk-1-check")
