@@ -1160,6 +1160,20 @@ void backward_sub_block(const TileLists<S>& tl, const Rows<S>& rw, const Lanes<S
   }
 }
 
+// dst[0, n) = src[0, n); float: with streaming stores where dst is 32-byte aligned (the
+// blocks' sums are written once, read once: no read of the destination for ownership).
+template <typename S>
+inline void stream_copy(const S* src, size_t n, S* dst) { std::copy(src, src + n, dst); }
+#if defined(__AVX2__) || defined(__AVX512F__)
+template <>
+inline void stream_copy<float>(const float* src, size_t n, float* dst) {
+  size_t i = 0;
+  if ((reinterpret_cast<uintptr_t>(dst) & 31) == 0)
+    for (; i + 8 <= n; i += 8) _mm256_stream_ps(dst + i, _mm256_loadu_ps(src + i));
+  std::copy(src + i, src + n, dst + i);
+}
+#endif
+
 // Gradient sums of one backward pass, by block: block b's rows (one per Gaussian it
 // lists: the NG + NB parameter sums and the D feature sums, `a.stride` values) go to rows
 // [start[b], start[b] + count[b]) of `sums`, their ranks to the same entries of `rank`
@@ -1197,10 +1211,13 @@ void backward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* r
         lg.load(ln, a);
         backward_sub_block<S, DC>(tl, rw, ln, lg, a, local.data(), dots);
       });
-      std::copy(local.begin(), local.end(), sums + start[blk] * a.stride);
+      stream_copy(local.data(), local.size(), sums + start[blk] * a.stride);
       std::copy(tl.uniq.data(), tl.uniq.data() + n, rank + start[blk]);
       count[blk] = n;
     }
+#if defined(__AVX2__) || defined(__AVX512F__)
+    _mm_sfence();  // the streaming stores visible before the threads join
+#endif
   }
 }
 
@@ -1451,13 +1468,17 @@ void run_backward(const Inputs& in, const Grid& gr, const torch::Tensor& g_base,
   const int64_t m = bn.m;
   const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
   const int nblk = bx * by;
-  // block b's rows start at the sum of the list lengths of the blocks before it
+  // block b's rows start at the sum of the list lengths of the blocks before it, each
+  // rounded up to 8 rows (8 rows of stride values are a multiple of 32 bytes: the blocks'
+  // rows start aligned for stream_copy)
   std::vector<int64_t> start(nblk + 1, 0);
   {
     const int32_t* lists[SPAN * SPAN];
     int lens[SPAN * SPAN], tx0, ty0;
-    for (int b = 0; b < nblk; ++b)
-      start[b + 1] = start[b] + block_lists(b, bx, bn.off(), bn.rk(), gr, lists, lens, tx0, ty0);
+    for (int b = 0; b < nblk; ++b) {
+      const int len = block_lists(b, bx, bn.off(), bn.rk(), gr, lists, lens, tx0, ty0);
+      start[b + 1] = start[b] + (len + 7) / 8 * 8;
+    }
   }
   auto opt = in.means2d.options();
   // large and reused call after call: from the block pool (no page faults)
