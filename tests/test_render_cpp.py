@@ -226,15 +226,23 @@ def test_backward_reuses_the_forward_binning(built, monkeypatch):
     scene = make_scene(700, 75, 41, seed=21, D=64)
     _grads(scene, "cpp")
     assert len(calls) == 1
-    tensors, w, h, g_base, g_feat, binning = calls[0]
+    tensors, w, h, g_out, g_feat, binning = calls[0]
     packed, offsets, ranks = binning
     assert packed.shape[1] == 9 and offsets.numel() == ((w + 15) // 16) * ((h + 15) // 16) + 1
     assert ranks.numel() == int(offsets[-1]) > 0
-    reused = ext.backward(tensors, w, h, g_base, g_feat, binning)
-    again = ext.backward(tensors, w, h, g_base, g_feat, [])
+    reused = ext.backward(tensors, w, h, g_out, g_feat, binning)
+    again = ext.backward(tensors, w, h, g_out, g_feat, [])
     assert all(torch.equal(a, b) for a, b in zip(reused, again))
     with pytest.raises(RuntimeError, match="saved binning"):
-        ext.backward(tensors, w, h, g_base, g_feat, [packed, offsets, ranks[:-1].clone()])
+        ext.backward(tensors, w, h, g_out, g_feat, [packed, offsets, ranks[:-1].clone()])
+    # the output gradients: rgb [H*W*3], dsum and alpha [H*W], each empty where zero
+    assert [g.numel() for g in g_out] == [3 * w * h, w * h, w * h]
+    with pytest.raises(RuntimeError, match="g_rgb has the wrong size"):
+        ext.backward(tensors, w, h, [g_out[0][:-1].clone(), *g_out[1:]], g_feat, binning)
+    no_alpha = ext.backward(tensors, w, h, [*g_out[:2], g_out[2][:0]], g_feat, binning)
+    zero_alpha = ext.backward(tensors, w, h, [*g_out[:2], torch.zeros_like(g_out[2])], g_feat,
+                              binning)
+    assert all(torch.equal(a, b) for a, b in zip(no_alpha, zero_alpha))
 
 
 def test_feature_pixels_subset(built):

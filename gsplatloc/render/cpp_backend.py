@@ -250,17 +250,16 @@ class _CompositeCpp(torch.autograd.Function):
         means2d, conics, opacities, base_vals, feat_vals = ctx.saved_tensors
         st = ctx.st
         h, w = st.height, st.width
-        g_base = base_vals.new_zeros(h, w, 5)
-        for sl, g in ((slice(0, 3), g_rgb), (3, g_dsum), (4, g_alpha)):
-            if g is not None:
-                g_base[:, :, sl] = g
+        empty = base_vals.new_zeros(0)  # a zero gradient
+        g_out = [empty if g is None else g.to(base_vals.dtype).contiguous().view(-1)
+                 for g in (g_rgb, g_dsum, g_alpha)]
         if g_feat is None or feat_vals.shape[1] == 0:
             g_feat = feat_vals.new_zeros(0)
         else:
             g_feat = g_feat.to(feat_vals.dtype).contiguous()
         grads = _ext().backward(
             st.tensors(means2d, conics, opacities, base_vals, feat_vals), w, h,
-            g_base.view(h * w, 5), g_feat, ctx.binning)
+            g_out, g_feat, ctx.binning)
         return (*grads, None)
 
 

@@ -13,7 +13,7 @@
 std::vector<torch::Tensor> composite_forward(const std::vector<torch::Tensor>& tensors, int64_t width,
                                              int64_t height, int64_t feat_rows);
 std::vector<torch::Tensor> composite_backward(const std::vector<torch::Tensor>& tensors, int64_t width,
-                                              int64_t height, const torch::Tensor& g_base,
+                                              int64_t height, const std::vector<torch::Tensor>& g_out,
                                               const torch::Tensor& g_feat,
                                               const std::vector<torch::Tensor>& saved);
 torch::Tensor composite_tile_counts(const std::vector<torch::Tensor>& tensors, int64_t width, int64_t height);

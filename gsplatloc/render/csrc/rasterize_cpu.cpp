@@ -740,7 +740,9 @@ struct BwdArgs {
   const S* feat_vals;
   const int64_t* order;
   const int32_t* pixel_slot;
-  const S* g_base;  // [H*W, 5]
+  const S* g_rgb;    // [H*W, 3], or null: zero
+  const S* g_dsum;   // [H*W], or null: zero
+  const S* g_alpha;  // [H*W], or null: zero
   const S* g_feat;  // [rows, D] or null
   int D;
   int stride;       // NG + NB + D: one accumulator row
@@ -910,8 +912,12 @@ struct LaneGrads {
   std::vector<S> zero;  // [D] zeros: gf of the lanes without a feature row
 
   void load(const Lanes<S>& ln, const BwdArgs<S>& a) {
-    for (int p = 0; p < SBP; ++p)
-      for (int c = 0; c < NB; ++c) gb[c][p] = ln.pix[p] < 0 ? S(0) : a.g_base[NB * ln.pix[p] + c];
+    for (int p = 0; p < SBP; ++p) {
+      const int64_t px = ln.pix[p];
+      for (int c = 0; c < 3; ++c) gb[c][p] = px >= 0 && a.g_rgb ? a.g_rgb[3 * px + c] : S(0);
+      gb[3][p] = px >= 0 && a.g_dsum ? a.g_dsum[px] : S(0);
+      gb[4][p] = px >= 0 && a.g_alpha ? a.g_alpha[px] : S(0);
+    }
     int64_t row[SBP];
     fmask = a.g_feat ? feature_rows(ln, a, row) : 0;
     if (!fmask) return;
@@ -1455,7 +1461,7 @@ std::vector<torch::Tensor> forward(const std::vector<torch::Tensor>& tensors, in
 }
 
 template <typename S, int DC>
-void run_backward(const Inputs& in, const Grid& gr, const torch::Tensor& g_base,
+void run_backward(const Inputs& in, const Grid& gr, const std::vector<torch::Tensor>& g_out,
                   const torch::Tensor& g_feat, const std::vector<torch::Tensor>& saved,
                   std::vector<torch::Tensor>& out) {
   Binned<S> bn(in, gr, saved);
@@ -1463,7 +1469,10 @@ void run_backward(const Inputs& in, const Grid& gr, const torch::Tensor& g_base,
   BwdArgs<S> a{in.base_vals.data_ptr<S>(), in.feat_vals.data_ptr<S>(),
                in.order.data_ptr<int64_t>(),
                in.pixel_slot.numel() ? in.pixel_slot.data_ptr<int32_t>() : nullptr,
-               g_base.data_ptr<S>(), g_feat.numel() ? g_feat.data_ptr<S>() : nullptr, D,
+               g_out[0].numel() ? g_out[0].data_ptr<S>() : nullptr,
+               g_out[1].numel() ? g_out[1].data_ptr<S>() : nullptr,
+               g_out[2].numel() ? g_out[2].data_ptr<S>() : nullptr,
+               g_feat.numel() ? g_feat.data_ptr<S>() : nullptr, D,
                NG + NB + D};
   const int64_t m = bn.m;
   const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
@@ -1493,17 +1502,25 @@ void run_backward(const Inputs& in, const Grid& gr, const torch::Tensor& g_base,
                       out[3].data_ptr<S>(), out[4].data_ptr<S>());
 }
 
-// Backward. tensors as forward; g_base [H*W,5]; g_feat [feat_rows, D] or empty; saved:
-// the forward's binning (packed, offsets, ranks) or empty (binned again).
+// Backward. tensors as forward; g_out: the gradients of rgb [H*W*3], dsum [H*W] and alpha
+// [H*W], each empty where zero; g_feat [feat_rows, D] or empty; saved: the forward's
+// binning (packed, offsets, ranks) or empty (binned again).
 // Returns d means2d [N,2], d conics [N,3], d opacities [N], d base_vals [N,5],
 // d feat_vals [N,D] (zero for Gaussians not in `order`).
 std::vector<torch::Tensor> backward(const std::vector<torch::Tensor>& tensors, int64_t width,
-                                    int64_t height, const torch::Tensor& g_base,
+                                    int64_t height, const std::vector<torch::Tensor>& g_out,
                                     const torch::Tensor& g_feat,
                                     const std::vector<torch::Tensor>& saved) {
   Inputs in = make_inputs(tensors, width, height);
   Grid gr(in.width, in.height);
-  check(g_base, "g_base", in.means2d.scalar_type());
+  TORCH_CHECK(g_out.size() == 3, "output gradients: rgb, dsum, alpha");
+  const char* names[3] = {"g_rgb", "g_dsum", "g_alpha"};
+  for (int k = 0; k < 3; ++k) {
+    if (!g_out[k].numel()) continue;
+    check(g_out[k], names[k], in.means2d.scalar_type());
+    TORCH_CHECK(g_out[k].numel() == (k == 0 ? 3 : 1) * width * height, names[k],
+                " has the wrong size");
+  }
   if (g_feat.numel()) check(g_feat, "g_feat", in.means2d.scalar_type());
   auto zeros_like = [](const torch::Tensor& t) { return pooled_zeros(t.sizes(), t.options()); };
   const bool any = in.order.numel() > 0;
@@ -1516,9 +1533,9 @@ std::vector<torch::Tensor> backward(const std::vector<torch::Tensor>& tensors, i
   const int64_t D = in.feat_vals.size(1);
   AT_DISPATCH_FLOATING_TYPES(in.means2d.scalar_type(), "gsplatloc_backward", [&] {
     if (D == 64)
-      run_backward<scalar_t, 64>(in, gr, g_base, g_feat, saved, out);
+      run_backward<scalar_t, 64>(in, gr, g_out, g_feat, saved, out);
     else
-      run_backward<scalar_t, 0>(in, gr, g_base, g_feat, saved, out);
+      run_backward<scalar_t, 0>(in, gr, g_out, g_feat, saved, out);
   });
   return out;
 }
@@ -1609,10 +1626,10 @@ std::vector<torch::Tensor> composite_forward(const std::vector<torch::Tensor>& t
   return forward(tensors, width, height, feat_rows);
 }
 std::vector<torch::Tensor> composite_backward(const std::vector<torch::Tensor>& tensors, int64_t width,
-                                              int64_t height, const torch::Tensor& g_base,
+                                              int64_t height, const std::vector<torch::Tensor>& g_out,
                                               const torch::Tensor& g_feat,
                                               const std::vector<torch::Tensor>& saved) {
-  return backward(tensors, width, height, g_base, g_feat, saved);
+  return backward(tensors, width, height, g_out, g_feat, saved);
 }
 torch::Tensor composite_tile_counts(const std::vector<torch::Tensor>& tensors, int64_t width, int64_t height) {
   return tile_counts(tensors, width, height);
