@@ -181,6 +181,10 @@ std::pair<torch::Tensor, torch::Tensor> bin(const Packed<S>* p, int64_t m, const
 // pass, bit for bit.
 constexpr int SPAN = 2;
 
+// The grid's blocks of SPAN x SPAN tiles: per row, and in all (block b: row b / blocks_x).
+inline int blocks_x(const Grid& gr) { return (gr.tiles_x + SPAN - 1) / SPAN; }
+inline int blocks(const Grid& gr) { return blocks_x(gr) * ((gr.tiles_y + SPAN - 1) / SPAN); }
+
 template <typename S>
 struct TileLists {
   std::vector<Packed<S>> g;
@@ -708,7 +712,7 @@ template <typename S, int DC>
 void forward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ranks,
                    const Grid& gr, const FwdArgs<S>& a) {
   // blocks of SPAN x SPAN tiles (TileLists::build_block)
-  const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
+  const int bx = blocks_x(gr), nblk = blocks(gr);
 #pragma omp parallel
   {
     TileLists<S> tl;
@@ -717,7 +721,7 @@ void forward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ra
     std::vector<const S*> fp;  // features_f64's gathered rows
     std::vector<S> wc;
 #pragma omp for schedule(dynamic, 1)
-    for (int blk = 0; blk < bx * by; ++blk) {
+    for (int blk = 0; blk < nblk; ++blk) {
       const int32_t* lists[SPAN * SPAN];
       int lens[SPAN * SPAN], tx0, ty0;
       block_lists(blk, bx, offsets, ranks, gr, lists, lens, tx0, ty0);
@@ -1191,7 +1195,7 @@ template <typename S, int DC>
 void backward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* ranks,
                     const Grid& gr, const BwdArgs<S>& a, const int64_t* start, S* sums,
                     int32_t* rank, int32_t* count) {
-  const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
+  const int bx = blocks_x(gr), nblk = blocks(gr);
 #pragma omp parallel
   {
     TileLists<S> tl;
@@ -1202,7 +1206,7 @@ void backward_tiles(const Packed<S>* p, const int32_t* offsets, const int32_t* r
     // a Gaussian listed in several of the block's tiles is copied, and its sums leave the
     // block, once per block instead of once per tile
 #pragma omp for schedule(dynamic, 1)
-    for (int blk = 0; blk < bx * by; ++blk) {
+    for (int blk = 0; blk < nblk; ++blk) {
       const int32_t* lists[SPAN * SPAN];
       int lens[SPAN * SPAN], tx0, ty0;
       count[blk] = 0;
@@ -1265,7 +1269,6 @@ void merge_block_sums(const Packed<S>* p, const int64_t* order, int64_t m, int64
     S* df = dfeat + int64_t(D) * g;
     if (D > 0) std::fill(df, df + D, S(0));
     for (int32_t k = first[r]; k < first[r + 1]; ++k) {
-      if (k + 2 < first[r + 1]) __builtin_prefetch(sums + entry[k + 2] * stride);
       const S* src = sums + entry[k] * stride;
       for (int j = 0; j < NS; ++j) row[j] += src[j];
 #pragma omp simd
@@ -1475,8 +1478,7 @@ void run_backward(const Inputs& in, const Grid& gr, const std::vector<torch::Ten
                g_feat.numel() ? g_feat.data_ptr<S>() : nullptr, D,
                NG + NB + D};
   const int64_t m = bn.m;
-  const int bx = (gr.tiles_x + SPAN - 1) / SPAN, by = (gr.tiles_y + SPAN - 1) / SPAN;
-  const int nblk = bx * by;
+  const int bx = blocks_x(gr), nblk = blocks(gr);
   // block b's rows start at the sum of the list lengths of the blocks before it, each
   // rounded up to 8 rows (8 rows of stride values are a multiple of 32 bytes: the blocks'
   // rows start aligned for stream_copy)
