@@ -45,10 +45,10 @@ def main(argv=None) -> int:
     if args.iterations:
         over["iterations"] = args.iterations
     if args.max_side:
-        over["feature_max_side"] = args.max_side
-        over["max_side"] = min(cfg.max_side, args.max_side)
+        over["feature_side"] = args.max_side
+        over["render_side"] = min(cfg.render_side, args.max_side)
     if args.render_side:
-        over["max_side"] = args.render_side
+        over["render_side"] = args.render_side
     if args.depth_weight is not None:
         over["depth_weight"] = args.depth_weight
     cfg = dataclasses.replace(cfg, **over)
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
         "threads": torch.get_num_threads(),
         "build_s": round(build_s, 1),
         "build_stage_s": tr.get("time_s"),
-        "iterations": cfg.iterations, "render_side": cfg.max_side, "feature_side": cfg.feature_max_side,
+        "iterations": cfg.iterations, "render_side": cfg.render_side, "feature_side": cfg.feature_side,
         "depth_weight": cfg.depth_weight,
         "num_mapping": len(scene.mapping), "num_query": len(scene.queries),
         "num_gaussians": len(gm),

@@ -1,46 +1,42 @@
 #!/usr/bin/env bash
-# The GPU check of gsplatloc, as ONE call of the device tool (at most 8 minutes on an
-# H100; Python 3.12 with torch 2.11 + CUDA 13 preinstalled, no network):
+# The GPU check of gsplatloc in one call: build gsplat, run the CUDA tests, benchmark the
+# rasterizer, build and localize the generated room on the GPU. For anyone with a CUDA
+# machine (benchmarks/README.md); from the repository root:
 #
-#   bash benchmarks/gpu_check.sh        # from the repository root, carry: [".whl"]
+#   pip install -e '.[cuda,test]'          # after a CUDA build of torch; needs nvcc and ninja
+#   GPU_CHECK_STEPS=info,build,tests,bench,e2e GPU_CHECK_BUDGET_S=1800 bash benchmarks/gpu_check.sh
 #
-#   1. info     GPU, driver, nvcc, torch
-#   2. install  the carried packages from .whl/ (benchmarks/prepare_gpu_wheels.sh made
-#               them: site.tar.xz is unpacked into /tmp/site, plain wheels go through
-#               pip --no-index --no-deps --target /tmp/site); PYTHONPATH=/tmp/site:<repo>.
-#               A carried .whl/gsplat_ext.tar.xz (an earlier run's build) is unpacked
-#               into TORCH_EXTENSIONS_DIR, so that step 3 only checks and loads it
-#   3. build    gsplat's CUDA extension (torch's JIT build; MAX_JOBS = cores,
-#               TORCH_CUDA_ARCH_LIST = this card's compute capability only; measured on
-#               2 CPU cores here: 1050 CPU-seconds, the longest file 100 s, so about 2
-#               minutes on 16). A fresh build is packed to $OUT/gsplat_ext.tar.xz (a few
-#               MB) for later calls to carry. If gsplat is not usable, every later step
-#               runs with GSPLATLOC_RENDER_BACKEND=torch (no second build attempt)
-#   4. tests    pytest -m cuda: tests/test_gsplat_backend.py (parity with the torch
-#               backend, the pipeline with each backend), then the other CUDA tests with
-#               the torch backend they were written for
-#   5. bench    benchmarks/render_bench.py --device cuda, --backend gsplat and torch
-#   6. e2e      benchmarks/e2e.py generated --device cuda (640x480, the GPU settings)
-#               with E2E_ITERS iterations; "auto" (the default) = as many as the time
-#               left allows at E2E_MS_PER_IT ms per iteration plus E2E_OVERHEAD_S, in
-#               steps of 500, at most the paper's 15000
+# Steps (GPU_CHECK_STEPS, comma-separated; default all six):
+#   1. info     GPU, driver, nvcc, g++, torch
+#   2. install  only for a machine without network: unpacks what benchmarks/prepare_gpu_wheels.sh
+#               put into .whl/ (site.tar.xz, or plain wheels) into GPU_CHECK_SITE, and an earlier
+#               run's gsplat build (.whl/gsplat_ext.tar.xz) into TORCH_EXTENSIONS_DIR;
+#               PYTHONPATH=GPU_CHECK_SITE:<repo>
+#   3. build    gsplat's CUDA extension (torch's JIT build, MAX_JOBS = cores,
+#               TORCH_CUDA_ARCH_LIST = this card's compute capability; about 1000 CPU-seconds).
+#               A fresh build is packed to $OUT/gsplat_ext.tar.xz for later runs to reuse. If
+#               gsplat is not usable, the later steps run with GSPLATLOC_RENDER_BACKEND=torch
+#   4. tests    pytest -m cuda: tests/test_gsplat_backend.py (parity with the torch backend,
+#               the pipeline with each backend), then the other CUDA tests on the torch backend
+#   5. bench    benchmarks/render_bench.py --device cuda, with gsplat and with torch
+#   6. e2e      benchmarks/e2e.py generated --device cuda (the GPU settings) with E2E_ITERS
+#               iterations; "auto" (the default) = as many as the time left allows at
+#               E2E_MS_PER_IT ms per iteration plus E2E_OVERHEAD_S, in steps of 500, at most 15000
 #
-# Each step is time-boxed with `timeout` and by what is left of GPU_CHECK_BUDGET_S; a
-# failed step is logged and the later steps still run; the total wall time is printed.
-# Files under $OUT (7, flat):
+# Each step is time-boxed with `timeout` and by what is left of GPU_CHECK_BUDGET_S; a failed
+# step is logged and the later steps still run. It prints a summary (steps, the render
+# speed-ups, the e2e medians and timings) and writes under $OUT (default ./gpu_check_out):
 #   summary.json       steps (status, seconds), the render speed-up table, both
 #                      render_bench results in full, the e2e JSON line
-#   run.log            this script's whole output (its summary table last)
+#   run.log            this script's whole output (its summary last)
 #   build.log          the gsplat build (verbose)     tests.log   pytest output
 #   e2e.log            e2e.py's output, its JSON line last
 #   e2e_report.json    the full evaluation report (per query)
-#   gsplat_ext.tar.xz  the freshly built extension: copy it to .whl/ to reuse it
+#   gsplat_ext.tar.xz  a fresh build of the extension: copy it to .whl/ to reuse it
 #
-# Environment: GPU_CHECK_STEPS (default info,install,build,tests,bench,e2e; e.g. a second
-# call on the still-warm machine: "install,build,e2e" with E2E_ITERS=15000, the build
-# then only reloads), GPU_CHECK_BUDGET_S (455), BUILD_TIMEOUT_S (330), E2E_ITERS (auto),
-# E2E_MS_PER_IT (25), E2E_OVERHEAD_S (45), BENCH_REPS (10), GPU_CHECK_PYTHON (python3),
-# GPU_CHECK_SITE (/tmp/site), TORCH_EXTENSIONS_DIR (/tmp/torch_ext), MAX_JOBS (nproc).
+# Environment: GPU_CHECK_STEPS, GPU_CHECK_BUDGET_S (455), BUILD_TIMEOUT_S (330), E2E_ITERS
+# (auto), E2E_MS_PER_IT (25), E2E_OVERHEAD_S (45), BENCH_REPS (10), GPU_CHECK_PYTHON (python3),
+# GPU_CHECK_SITE (/tmp/site), TORCH_EXTENSIONS_DIR (/tmp/torch_ext), MAX_JOBS (nproc), OUT.
 set -u
 T0=$(date +%s)
 cd "$(dirname "$0")/.." || exit 1

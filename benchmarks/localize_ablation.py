@@ -4,7 +4,7 @@
 
 Each CONFIG_JSON is a dict of LocalizerConfig fields (``warp`` and ``pnp`` as dicts of
 WarpConfig / PnPConfig fields), plus an optional ``"variants"`` list (default coarse, base, fine), e.g.
-``'{"fine_warp": "off"}' '{"fine_landmark_reproj_error": 3.0, "fine_landmark_ratio": 0.95}'``;
+``'{"fine_warp": "off"}' '{"fine_mean_with_base": false}'``;
 none = the defaults. Prints one JSON line per config: per variant the median translation
 (cm = scene units x 100), median rotation (deg), localized count and median seconds per
 query, and per query (translation cm and rotation deg of each variant, Fine's aligned-render PSNR when the
@@ -29,11 +29,15 @@ from gsplatloc.mapping import GaussianMap
 def run_config(gm: GaussianMap, scene, images: list, cfg: dict) -> dict:
     cfg = dict(cfg)
     variants = tuple(cfg.pop("variants", ("coarse", "base", "fine")))
-    if "warp" in cfg:
-        cfg["warp"] = WarpConfig(**cfg["warp"])
-    if "pnp" in cfg:
-        cfg["pnp"] = PnPConfig(**cfg["pnp"])
-    loc = Localizer(gm, config=LocalizerConfig(**cfg))
+    try:
+        if "warp" in cfg:
+            cfg["warp"] = WarpConfig(**cfg["warp"])
+        if "pnp" in cfg:
+            cfg["pnp"] = PnPConfig(**cfg["pnp"])
+        config = LocalizerConfig(**cfg)
+    except TypeError as e:  # an unknown field
+        raise SystemExit(f"localize_ablation: {e}") from None
+    loc = Localizer(gm, config=config)
     errs = {v: [] for v in variants}
     times = {v: [] for v in variants}
     per_query = []

@@ -46,6 +46,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from gsplatloc.localize import LocalizerConfig
+    from gsplatloc.localize.fine import FINE_LANDMARK_SIMILARITY, FINE_RADIUS_PX, FINE_TOP_K
     from gsplatloc.localize.guided import guided_matches
     from gsplatloc.localize.matching import nearest_neighbours
     from gsplatloc.render.cpp_backend import cpp_status
@@ -86,13 +87,13 @@ def main() -> None:
     m = min(n, 45_000)
     pt_uv = rng.uniform([0, 0], [640, 360], (m, 2))
     pt_desc = targets[:m].contiguous()
-    k = cfg.fine_top_k
+    k = FINE_TOP_K
     near = rng.choice(m, k)
     kp_uv = pt_uv[near] + rng.normal(0, 3.0, (k, 2))
     kp_desc = F.normalize(pt_desc[near] + 0.5 * torch.randn(k, d, generator=g) / d ** 0.5, dim=1)
     rows = []
-    for radius in cfg.fine_radius_px:
-        kw = dict(radius=float(radius), min_similarity=cfg.fine_landmark_similarity, ratio=cfg.fine_landmark_ratio)
+    for radius in FINE_RADIUS_PX:
+        kw = dict(radius=float(radius), min_similarity=FINE_LANDMARK_SIMILARITY)
         ra = guided_matches(kp_uv, kp_desc, pt_uv, pt_desc, backend="python", **kw)
         rb = guided_matches(kp_uv, kp_desc, pt_uv, pt_desc, backend="cpp", **kw)
         t_ref = _median_s(lambda: guided_matches(kp_uv, kp_desc, pt_uv, pt_desc, backend="python", **kw), args.reps)

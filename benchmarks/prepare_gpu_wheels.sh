@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Fill .whl/ with the Python packages that the GPU image (Python 3.12, torch 2.11 +
-# CUDA 13) lacks for gsplatloc, for benchmarks/gpu_check.sh to install there (no network).
+# Fill .whl/ with the Python packages that a CUDA machine without network (here: an image
+# with Python 3.12 and torch 2.11 + CUDA 13) lacks for gsplatloc, for the install step of
+# benchmarks/gpu_check.sh. Run it on a machine with network; copy .whl/ along with the
+# repository. A CUDA machine with network needs none of this: pip install -e '.[cuda,test]'.
 #
 #   bash benchmarks/prepare_gpu_wheels.sh          # from anywhere; writes <repo>/.whl/
 #
@@ -16,8 +18,8 @@
 #   gsplat                the CUDA rasterizer: a pure-Python wheel with its CUDA sources,
 #                         compiled on first use (torch's JIT build: ninja + nvcc)
 #
-# Size: the seven wheels are 69.4 MB, over the 64 MiB that a device call may carry with
-# the working tree (pycolmap alone is 38 MB). They are therefore unpacked and carried as
+# Size: the seven wheels are 69.4 MB, over a 64 MiB transfer limit that this project's GPU
+# runs had (pycolmap alone is 38 MB). They are therefore unpacked and carried as
 # ONE xz archive of their contents, .whl/site.tar.xz (about 41 MB): unpacking it into a
 # folder is what `pip install --target` does for these wheels (none has a .data part).
 # PACK=0 keeps the plain wheels in .whl/ instead (the device README's pip recipe), for

@@ -1,9 +1,10 @@
 """Benchmark of structure from motion on real photos: prints one JSON object per scene.
 
-    .venv/bin/python benchmarks/sfm_bench.py [--data ../shared/data] [--out /tmp/gsplatloc_sfm_bench]
-                                             [--scenes ngp_fox strecha_entry-P10] [--max-features 8192]
+    .venv/bin/python benchmarks/sfm_bench.py SCENE [SCENE ...] [--out /tmp/gsplatloc_sfm_bench]
+                                             [--max-features 8192]
 
-For each scene it runs :func:`gsplatloc.sfm.pipeline.run_sfm` on ``SCENE/images`` only
+Each SCENE is a posed scene folder (any layout) with an ``images/`` folder of photos. For
+each it runs :func:`gsplatloc.sfm.pipeline.run_sfm` on ``SCENE/images`` only
 (the photos; the provided model is not used), with the provided ``test.txt`` as the
 query list so that the SfM scene has the same mapping / query split as the reference
 one, and writes the canonical SfM scene to ``OUT/<scene>`` (kept, so that maps can be
@@ -13,7 +14,7 @@ Fields: ``registered`` / ``images``, ``unregistered``, ``points`` (mapping-only 
 of the scene) and ``points_sfm`` (SfM model), ``reprojection_error_px`` (SfM model),
 ``sfm_time_s`` and per-stage times, ``matcher``, and the accuracy of the SfM poses of
 all registered images against the provided model after a 7-DoF similarity alignment
-(:func:`~gsplatloc.sfm.pipeline.aligned_pose_errors`: gauge rotation from the cameras'
+(:func:`~gsplatloc.sfm.align.aligned_pose_errors`: gauge rotation from the cameras'
 orientations, scale and translation from their centres): ``median_center_error`` in the
 reference's units, ``median_center_error_pct`` of the scene size (largest distance
 between reference camera centres), ``median_rotation_deg``, and the maxima; also
@@ -35,13 +36,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from gsplatloc.data import load_scene  # noqa: E402
-from gsplatloc.sfm.pipeline import aligned_pose_errors, run_sfm  # noqa: E402
+from gsplatloc.sfm.align import aligned_pose_errors  # noqa: E402
+from gsplatloc.sfm.pipeline import run_sfm  # noqa: E402
 
-SCENES = ("ngp_fox", "strecha_entry-P10")
-
-
-def bench_scene(data: Path, name: str, out_root: Path, max_features: int, progress: bool) -> dict:
-    src = data / name
+def bench_scene(src: Path, out_root: Path, max_features: int, progress: bool) -> dict:
+    name = src.resolve().name
     ref = load_scene(src)
     queries = [f.name for f in ref.queries]
     out = out_root / name
@@ -93,15 +92,14 @@ def bench_scene(data: Path, name: str, out_root: Path, max_features: int, progre
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    ap.add_argument("scenes", type=Path, nargs="+", help="posed scene folders, each with an images/ folder")
     ap.add_argument("--out", type=Path, default=Path("/tmp/gsplatloc_sfm_bench"))
-    ap.add_argument("--scenes", nargs="+", default=list(SCENES))
     ap.add_argument("--max-features", type=int, default=8192)
     ap.add_argument("--quiet", action="store_true", help="no per-stage progress lines (stderr)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    for name in args.scenes:
-        res = bench_scene(args.data, name, args.out, args.max_features, progress=not args.quiet)
+    for src in args.scenes:
+        res = bench_scene(src, args.out, args.max_features, progress=not args.quiet)
         print(json.dumps(res), flush=True)
     return 0
 

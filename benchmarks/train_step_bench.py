@@ -1,6 +1,6 @@
 """Time (and profile) training steps on a real scene and map: prints one JSON object.
 
-    .venv/bin/python benchmarks/train_step_bench.py SCENE MAP [--max-side 320] [--steps 20]
+    .venv/bin/python benchmarks/train_step_bench.py SCENE MAP [--render-side 320] [--steps 20]
                                                      [--profile 10]
 
 The map's Gaussians (e.g. one built by ``gsplatloc build-map``, ~80k with the CPU
@@ -26,24 +26,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("scene")
     ap.add_argument("map")
-    ap.add_argument("--max-side", type=int, default=320)
+    ap.add_argument("--render-side", type=int, default=320)
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--profile", type=int, default=0)
     args = ap.parse_args()
 
     from gsplatloc.data import load_scene
     from gsplatloc.mapping.gaussians import GaussianMap
-    from gsplatloc.mapping.trainer import (Trainer, TrainConfig, attach_sparse_depth, prepare_views,
-                                           scene_extent)
+    from gsplatloc.mapping import TrainConfig
+    from gsplatloc.mapping.config import SH_INCREASE_EVERY
+    from gsplatloc.mapping.targets import attach_sparse_depth, prepare_views, scene_extent
+    from gsplatloc.mapping.trainer import Trainer
     from gsplatloc.render import cpp_backend
 
     scene = load_scene(args.scene)
-    cfg = TrainConfig(max_side=args.max_side, device="cpu").resolved()
+    cfg = TrainConfig(render_side=args.render_side, device="cpu").resolved()
     views = prepare_views(scene.mapping, cfg, progress=False, with_depth=False)
-    attach_sparse_depth(views, scene.points, cfg.sparse_depth_cell)
+    attach_sparse_depth(views, scene.points)
     trainer = Trainer(GaussianMap.load(args.map), views, cfg, scene_extent(scene.mapping))
     # past densification and with every SH degree active: steps of one size
-    trainer.step = max(cfg.densify.refine_stop, cfg.sh_degree * cfg.sh_increase_every) + 1
+    trainer.step = max(cfg.densify.refine_stop, cfg.sh_degree * SH_INCREASE_EVERY) + 1
     modes = {"compiled_projection": True, "torch_projection": False}
     times: dict = {k: [] for k in modes}
     for _ in range(3):  # warm-up (and the extension's build on first use)
@@ -56,7 +58,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 trainer.train_step()
                 times[name].append(time.perf_counter() - t0)
-    out = {"scene": scene.name, "gaussians": trainer.num_gaussians, "max_side": args.max_side,
+    out = {"scene": scene.name, "gaussians": trainer.num_gaussians, "render_side": args.render_side,
            "threads": torch.get_num_threads(), "steps": args.steps}
     for name in modes:
         out[f"{name}_step_s"] = round(statistics.median(times[name]), 4)

@@ -78,7 +78,7 @@ def coarse_landmarks(gm, scene) -> dict:
     from gsplatloc.mapping import GaussianMap
     from gsplatloc.mapping.landmarks import build_landmarks
 
-    lm = build_landmarks(gm, scene.mapping, get_extractor("cpu"), max_side=256, progress=False)
+    lm = build_landmarks(gm, scene.mapping, get_extractor("cpu"), feature_side=256, progress=False)
     with_lm = GaussianMap(**gm.tensors(), meta=dict(gm.meta), landmarks=lm)
     out = {}
     for name, cfg in (("landmarks", LocalizerConfig()), ("gaussians", LocalizerConfig(coarse_targets="gaussians"))):

@@ -7,6 +7,6 @@ Importing the top-level package is cheap: sub-packages load on first use.
 """
 from __future__ import annotations
 
-__version__ = "0.1.0"
+__version__ = "1.0.0"
 
 from .errors import GsplatlocError, MapError, SceneError  # noqa: F401

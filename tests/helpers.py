@@ -7,7 +7,7 @@ from __future__ import annotations
 # XFeat targets at the same resolution
 ROOM = dict(width=256, height=192, num_mapping=24, num_query=6)
 # (the room is rendered with one fixed exposure: no per-view exposure model, as in the demo)
-TRAIN = dict(iterations=400, max_side=256, feature_max_side=256, device="cpu", checkpoint_every=0, exposure=False)
+TRAIN = dict(iterations=400, render_side=256, feature_side=256, device="cpu", exposure=False)
 
 
 def one_line_error(excinfo, *must_contain: str) -> str:

@@ -216,7 +216,8 @@ def test_hopeless_queries_are_not_localized(query, room_localizer, kind):
 def test_blank_query_pixels_do_not_count_in_verification(query, room_localizer):
     """A pose cannot pass the photometric check on a blank part of the query: with the
     lower two thirds grey-filled, the score is computed on the top third alone."""
-    from gsplatloc.localize.localizer import _Timer, query_content_mask
+    from gsplatloc.localize.result import StageTimer
+    from gsplatloc.localize.verify import query_content_mask
 
     f, upright, _ = query
     H = upright.shape[0]
@@ -224,7 +225,7 @@ def test_blank_query_pixels_do_not_count_in_verification(query, room_localizer):
     cut[H // 3:] = 128
     mask = query_content_mask(torch_grey(cut))
     assert not mask[H // 3 + 3:].any() and mask[: H // 3 - 3].float().mean() > 0.5
-    timer = _Timer(room_localizer.device)
+    timer = StageTimer(room_localizer.device)
     K = f.camera.K
     s_true = room_localizer.verify(upright, f.R, f.t, K, timer)
     s_cut = room_localizer.verify(cut, f.R, f.t, K, timer)
@@ -239,7 +240,8 @@ def torch_grey(img: np.ndarray):
     return torch.from_numpy(img).float().mean(-1) / 255.0
 
 
-@pytest.mark.parametrize("bad", ["1,2,3", "a,b,c,d", "nan,500,320,240", "-500,500,320,240", "500,500,1e6,240"])
+@pytest.mark.parametrize("bad", ["1,2,3", "a,b,c,d", "nan,500,320,240", "-500,500,320,240", "500,500,1e6,240",
+                                 "500,500,-1,240"])
 def test_bad_intrinsics_are_listed_not_localized(room_map, query, tmp_path, bad, capsys):
     f, upright, _ = query
     img = tmp_path / "q.png"

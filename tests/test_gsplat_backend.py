@@ -554,7 +554,7 @@ def test_pipeline_on_cuda(backend, room_scene, monkeypatch, tmp_path):
     monkeypatch.setenv(ENV, backend)
     assert rasterize_mod.resolve_backend("auto", "cuda") == backend
     torch.manual_seed(0)
-    cfg = TrainConfig(iterations=400, max_side=256, feature_max_side=256, device="cuda", checkpoint_every=0)
+    cfg = TrainConfig(iterations=400, render_side=256, feature_side=256, device="cuda")
     gm = build_map(room_scene, cfg, out=tmp_path / "map", progress=False)
     loc = Localizer(gm, device="cuda")
     report = evaluate(loc, room_scene, ("coarse", "base", "fine"), progress=False)

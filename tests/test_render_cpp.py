@@ -585,9 +585,9 @@ def test_gradcheck_fused_projection(built, sh_degree):
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-6, rtol=1e-5)
 
 
-def test_cpp_backend_projection_paths(built, monkeypatch):
+def test_cpp_backend_projection_paths(built):
     """cpp projects in compiled code unless viewmat / K require grad (then torch
-    autograd, and viewmat gets its gradient) or FUSED_PROJECTION is off."""
+    autograd, and viewmat gets its gradient)."""
     scene = make_scene(200, 40, 32, seed=41, D=3, behind=2, sh_degree=2)
 
     def render(backend, viewmat_grad):
@@ -608,12 +608,7 @@ def test_cpp_backend_projection_paths(built, monkeypatch):
     assert fused(o_f) and gv_f is None
     assert _maxdiff(gm_t, gm_f) <= 1e-9 * float(gm_t.abs().max())
     assert _maxdiff(o_t.rgb.detach(), o_f.rgb.detach()) <= 1e-10
-    monkeypatch.setattr(cpp_backend, "FUSED_PROJECTION", False)
-    o_u, _, gm_u = render("cpp", False)
-    assert not fused(o_u)
-    assert _maxdiff(gm_t, gm_u) <= 1e-9 * float(gm_t.abs().max())
     kgrad = scene["K"].clone().requires_grad_()
-    monkeypatch.setattr(cpp_backend, "FUSED_PROJECTION", True)
     o_k = _render(dict(scene, K=kgrad), "cpp", sh_degree=2)
     assert not fused(o_k)
     o_k.rgb.sum().backward()

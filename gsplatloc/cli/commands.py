@@ -10,20 +10,19 @@ from ..util import atomic_write_text, check_writable
 
 
 def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
-    from ..mapping.trainer import cpu_or_gpu_defaults
+    from ..mapping import cpu_or_gpu_defaults
 
     cfg = cpu_or_gpu_defaults(args.device)
     overrides = {}
     if getattr(args, "iterations", None):
         overrides["iterations"] = args.iterations
     if getattr(args, "max_side", None):
-        overrides["feature_max_side"] = args.max_side
-        overrides["max_side"] = min(cfg.max_side, args.max_side)
+        overrides["feature_side"] = args.max_side
+        overrides["render_side"] = min(cfg.render_side, args.max_side)
     if getattr(args, "render_side", None):
-        overrides["max_side"] = args.render_side
+        overrides["render_side"] = args.render_side
     # flags named as their TrainConfig field; None = not given (0 and False are values)
-    for name in ("depth_weight", "sparse_depth_weight", "opacity_reg", "opaque_weight", "opaque_threshold",
-                 "exposure", "max_gaussians", "flat_weight"):
+    for name in ("depth_weight", "sparse_depth_weight", "opaque_weight", "exposure", "max_gaussians"):
         if getattr(args, name, None) is not None:
             overrides[name] = getattr(args, name)
     overrides["seed"] = getattr(args, "seed", 0)
@@ -33,9 +32,11 @@ def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
 
 
 def cmd_make_scene(args: argparse.Namespace) -> int:
+    from ..data.writer import check_output_folder
     from ..synthetic import make_scene
 
-    check_writable(Path(args.out) / "scene.json", "scene folder")
+    check_output_folder(Path(args.out), args.overwrite, "pass --overwrite or choose another folder")
+    check_writable(Path(args.out) / "scene.json", "scene folder")  # makes the folder: make_scene takes an empty one
     t = time.time()
     out = make_scene(args.out, seed=args.seed, overwrite=args.overwrite)
     from ..data import load_scene
@@ -57,7 +58,7 @@ def cmd_build_map(args: argparse.Namespace) -> int:
         scene.points, scene.colors = read_point_cloud(args.init_points)
     cfg = _train_config(args)
     print(f"scene: {scene.summary()}")
-    print(f"training: {cfg.iterations} iterations, render {cfg.max_side}px, XFeat targets {cfg.feature_max_side}px, "
+    print(f"training: {cfg.iterations} iterations, render {cfg.render_side}px, XFeat targets {cfg.feature_side}px, "
           f"device {cfg.device}")
     t = time.time()
     gm = build_map(scene, cfg, out=args.out, resume=not args.no_resume)

@@ -19,7 +19,7 @@ from ..errors import GsplatlocError
 from ..util import to_jsonable
 
 #: the demo's CPU settings: the whole demo in under 5 minutes on a 2-core machine
-DEMO_CPU = dict(iterations=2000, max_side=320, feature_max_side=640, max_gaussians=60_000)
+DEMO_CPU = dict(iterations=2000, render_side=320, feature_side=640, max_gaussians=60_000)
 #: queries (evenly spaced) of the accuracy-vs-iteration figure's Adam curve
 ADAM_CURVE_QUERIES = 8
 
@@ -47,13 +47,13 @@ def run_demo(out: Path, scene_path: Optional[Path] = None, iterations: Optional[
     if scene_path is None:
         # the generated room is rendered with one fixed exposure (colour is a function of the
         # surface point only): the per-view exposure model has nothing to explain there and
-        # fits noise instead (Fine 0.54 -> 0.70 cm with it, README "What changed")
+        # would fit noise instead
         cfg = dataclasses.replace(cfg, exposure=False)
-    print(f"         mapping settings: {cfg.iterations} iterations, renders {cfg.max_side}px, XFeat targets "
-          f"{cfg.feature_max_side}px, at most {cfg.max_gaussians} Gaussians, "
+    print(f"         mapping settings: {cfg.iterations} iterations, renders {cfg.render_side}px, XFeat targets "
+          f"{cfg.feature_side}px, at most {cfg.max_gaussians} Gaussians, "
           f"exposure model {'on' if cfg.exposure else 'off'}, device {cfg.device}"
-          + (" (the demo's CPU settings, for 5 minutes on 2 cores; README lists better settings and their "
-             "figures)" if cfg.device == "cpu" else ""))
+          + (" (the demo's CPU settings, for 5 minutes on 2 cores; the build-map defaults make better maps)"
+             if cfg.device == "cpu" else ""))
     map_dir = out / "map"
     gm = build_map(scene, cfg, out=map_dir, progress=progress)
     q = gm.meta["training"].get("query", {})
@@ -108,7 +108,7 @@ def _demo_config(device: str, iterations: Optional[int], max_side: Optional[int]
     if iterations:
         cfg = dataclasses.replace(cfg, iterations=iterations)
     if max_side:
-        cfg = dataclasses.replace(cfg, feature_max_side=max_side, max_side=min(cfg.max_side, max_side))
+        cfg = dataclasses.replace(cfg, feature_side=max_side, render_side=min(cfg.render_side, max_side))
     return dataclasses.replace(cfg, seed=seed)
 
 
@@ -123,7 +123,7 @@ def _demo_figures(loc, scene, gm, report: dict, results: dict, out: Path, adam_c
     curves = {"base (Gauss-Newton)": figures.curves_from_histories(
         frames, starts, [r.diagnostics.get("warp_history", []) for r in base])}
     if adam_curve:
-        # the paper's Adam runs 250 iterations per query (on 2 cores ~2 s each): on an
+        # the paper's Adam runs 250 iterations per query (seconds each on a CPU): on an
         # evenly spaced subset of at most ADAM_CURVE_QUERIES queries
         # (distinct and ascending: at most len(frames) points at least 1 apart)
         pick = np.linspace(0, len(frames) - 1, min(ADAM_CURVE_QUERIES, len(frames))).round().astype(int)

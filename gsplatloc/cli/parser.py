@@ -63,8 +63,6 @@ def _add_build_map(sub) -> None:
                    help="resize images so the longer side is at most PX (default 640)")
     p.add_argument("--render-side", type=_positive_int, default=None,
                    help="training render resolution, longer side (default 640, at most --max-side)")
-    p.add_argument("--flat-weight", type=float, default=None,
-                   help="weight of a loss on each Gaussian's smallest-to-largest scale ratio (flat Gaussians; 0 = off)")
     p.add_argument("--max-gaussians", type=_positive_int, default=None,
                    help="Gaussian budget of the densification (CPU default 80000; GPU 1000000)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
@@ -72,12 +70,8 @@ def _add_build_map(sub) -> None:
     p.add_argument("--depth-weight", type=float, default=None, help="L1 depth supervision weight (RGB-D scenes)")
     p.add_argument("--sparse-depth-weight", type=float, default=None,
                    help="relative-depth supervision weight at the scene's 3D points (SfM points)")
-    p.add_argument("--opacity-reg", type=float, default=None,
-                   help="weight of an L1 loss on the Gaussians' opacities (fewer half-transparent layers)")
     p.add_argument("--opaque-weight", type=float, default=None,
                    help="weight of an L1 loss on (1 - rendered alpha): opaque surfaces (0 = off)")
-    p.add_argument("--opaque-threshold", type=float, default=None,
-                   help="the opacity term pulls only pixels whose alpha is below this (default 1)")
     p.add_argument("--exposure", action=argparse.BooleanOptionalAction, default=None,
                    help="learn a colour gain and bias per mapping image (auto-exposure cameras)")
     p.add_argument("--init-points", type=Path, default=None, help="initial point cloud (.ply/.pcd) in the scene's frame")

@@ -12,7 +12,7 @@ Every image the project reads, mapping photos and queries alike, goes through
   images expanded, alpha composited onto white (NeRF-synthetic convention).
 
 :func:`image_header` reads the size and the EXIF tags from the file header without
-decoding the pixels. See ``docs/conventions.md`` (images and intrinsics).
+decoding the pixels; :func:`list_images` lists the image files of a folder. See ``docs/conventions.md`` (images and intrinsics).
 """
 from __future__ import annotations
 
@@ -26,8 +26,11 @@ import numpy as np
 
 from ..errors import SceneError
 
-__all__ = ["ImageHeader", "MAX_IMAGE_PIXELS", "decode_image", "image_header", "image_size",
-           "read_image"]
+__all__ = ["IMAGE_EXTENSIONS", "ImageHeader", "MAX_IMAGE_PIXELS", "decode_image", "image_header", "image_size",
+           "list_images", "read_image"]
+
+#: suffixes (lower case) of the files a folder of photos may hold
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
 
 #: larger images are refused (decompression bombs); 100 MP covers every camera we know
 MAX_IMAGE_PIXELS = 100_000_000
@@ -99,6 +102,15 @@ def image_size(path: Union[str, Path]) -> tuple[int, int]:
     """(width, height) of the upright image, from the file header."""
     hdr = image_header(path)
     return hdr.width, hdr.height
+
+
+def list_images(folder: Union[str, Path]) -> list[str]:
+    """Names of the image files directly in ``folder`` (hidden files ignored), sorted."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise SceneError(f"{folder}: no such folder of images")
+    return sorted(p.name for p in folder.iterdir()
+                  if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS)
 
 
 def read_image(path: Union[str, Path]) -> np.ndarray:

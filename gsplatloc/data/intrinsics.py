@@ -1,6 +1,13 @@
-"""Intrinsics for loose query images: ``--intrinsics``, a COLMAP cameras file, or EXIF."""
+"""Intrinsics for loose query images: ``--intrinsics``, a COLMAP cameras file, or EXIF.
+
+:func:`parse_intrinsics` is the one parser of ``"fx,fy,cx,cy"`` text, for the CLI's
+``--intrinsics`` and the service's ``intrinsics`` form field alike, with one rule
+(:func:`check_intrinsics`): finite values, fx, fy > 0, cx, cy > 0 and, where the image
+size is known, the principal point inside the image (what the localizer requires).
+"""
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Optional
 
@@ -11,17 +18,53 @@ from ..geometry import intrinsics_matrix, resize_intrinsics
 from .imageio import image_header, image_size
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
+INTRINSICS_EXAMPLE = "fx,fy,cx,cy in pixels"
 
 
-def parse_intrinsics(text: str) -> np.ndarray:
-    """``fx,fy,cx,cy`` -> K [3,3]."""
+def parse_numbers(text: Optional[str], n: int, field: str, example: str) -> np.ndarray:
+    """``n`` finite numbers [n] float64 from text separated by commas and/or spaces;
+    one-line :class:`SceneError` naming ``field`` otherwise."""
+    if text is None or not str(text).strip():
+        raise SceneError(f"missing {field} ({example})")
+    parts = [p for p in re.split(r"[,\s]+", str(text).strip()) if p]
     try:
-        fx, fy, cx, cy = (float(v) for v in text.split(","))
+        vals = np.array([float(p) for p in parts], dtype=np.float64)
     except ValueError:
-        raise SceneError(f"--intrinsics: expected fx,fy,cx,cy, got {text!r}") from None
-    if not (fx > 0 and fy > 0 and np.isfinite([fx, fy, cx, cy]).all()):
-        raise SceneError(f"--intrinsics: focal lengths must be positive and values finite, got {text!r}")
-    return intrinsics_matrix(fx, fy, cx, cy)
+        raise SceneError(f"{field} must be {n} comma-separated numbers ({example}), got {_short(text)!r}") from None
+    if len(vals) != n:
+        raise SceneError(f"{field} must be {n} comma-separated numbers ({example}), got {len(vals)}")
+    if not np.all(np.isfinite(vals)):
+        raise SceneError(f"{field} must be finite numbers, got {_short(text)!r}")
+    return vals
+
+
+def check_intrinsics(K: np.ndarray, size: Optional[tuple[int, int]] = None, field: str = "intrinsics") -> None:
+    """One-line :class:`SceneError` unless K [3,3] has fx, fy > 0 and cx, cy > 0 and, when
+    ``size`` (width, height) is given, the principal point inside the image."""
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    if fx <= 0 or fy <= 0:
+        raise SceneError(f"{field}: focal lengths must be positive, got fx={fx:g}, fy={fy:g}")
+    if cx <= 0 or cy <= 0:
+        raise SceneError(f"{field}: the principal point must be positive, got cx={cx:g}, cy={cy:g}")
+    if size is not None and not (cx < size[0] and cy < size[1]):
+        raise SceneError(f"{field}: principal point ({cx:g}, {cy:g}) lies outside the {size[0]}x{size[1]} image "
+                         "(intrinsics for another image size?)")
+
+
+def parse_intrinsics(text: Optional[str], size: Optional[tuple[int, int]] = None,
+                     field: str = "--intrinsics") -> np.ndarray:
+    """``"fx,fy,cx,cy"`` (pixels of the upright image, COLMAP convention) -> K [3,3] float64,
+    checked by :func:`check_intrinsics` (against ``size`` (width, height) when given)."""
+    fx, fy, cx, cy = parse_numbers(text, 4, field, INTRINSICS_EXAMPLE)
+    K = intrinsics_matrix(fx, fy, cx, cy)
+    check_intrinsics(K, size, field)
+    return K
+
+
+def _short(text, n: int = 60) -> str:
+    """``text`` on one line, cut to ``n`` characters (for error messages)."""
+    s = " ".join(str(text).split())
+    return s if len(s) <= n else s[: n - 3] + "..."
 
 
 def read_colmap_cameras(path: Path) -> list[tuple[int, int, np.ndarray]]:
@@ -76,7 +119,7 @@ def intrinsics_for_image(path: Path, intrinsics: Optional[str] = None, camera: O
                          exif: bool = False) -> np.ndarray:
     """K [3,3] for a loose image from the first source given; clear error if none."""
     if intrinsics:
-        return parse_intrinsics(intrinsics)
+        return parse_intrinsics(intrinsics, image_size(path))
     if camera is not None:
         w, h = image_size(path)
         cams = read_colmap_cameras(camera)

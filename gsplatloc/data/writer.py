@@ -21,6 +21,15 @@ from ..geometry import rotmat_to_quat
 from .scene import Camera, Frame, Scene
 
 
+def check_output_folder(out: Path, overwrite: bool, hint: str = "choose another --out or remove it") -> None:
+    """One-line :class:`SceneError` when ``out`` exists and is not an empty folder, unless
+    ``overwrite`` (an empty folder, e.g. made by a writability check, is written into)."""
+    out = Path(out)
+    if overwrite or not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return
+    raise SceneError(f"{out}: already exists ({hint})")
+
+
 def write_canonical_scene(
     out: Path,
     mapping: Sequence[Frame],
@@ -37,12 +46,12 @@ def write_canonical_scene(
     ``images`` maps a frame name to an RGB uint8 [H,W,3] array (else the frame's image
     is loaded and re-encoded, lossless PNG for .png names). ``depths`` maps a name to
     float depth [H,W] in scene units (0 = invalid), written as 16-bit
-    units/1000 (millimetres for metric scenes).
+    units/1000 (millimetres for metric scenes). An existing ``out`` is replaced when it is
+    an empty folder or ``overwrite`` is set (:func:`check_output_folder`).
     Returns ``out``.
     """
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise SceneError(f"{out}: already exists (choose another --out or remove it)")
+    check_output_folder(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:

@@ -11,7 +11,8 @@ from typing import Iterable, Sequence
 from tqdm.auto import tqdm
 
 from ..errors import GsplatlocError
-from ..localize.localizer import STAGES, VARIANTS, LocalizationResult, Localizer
+from ..localize import VARIANTS, LocalizationResult, Localizer
+from ..localize.result import STAGES
 from ..util import write_json  # noqa: F401  (re-exported: the report writer)
 from .metrics import RECALL_THRESHOLDS, median, pose_error, summarize
 

@@ -53,7 +53,7 @@ def _as_batch(images: Union[torch.Tensor, np.ndarray]) -> torch.Tensor:
             images = images[:, :, None]
         if images.ndim != 3:
             raise GsplatlocError(f"expected an image [H,W,3], got shape {images.shape}")
-        images = torch.from_numpy(np.ascontiguousarray(images)).permute(2, 0, 1)
+        images = torch.from_numpy(_writable(images)).permute(2, 0, 1)
     if images.ndim == 3:
         images = images[None]
     if images.ndim != 4:
@@ -176,5 +176,12 @@ def get_extractor(device: Union[str, torch.device] = "cpu") -> XFeatExtractor:
 
 def image_to_tensor(img: np.ndarray, device: Optional[Union[str, torch.device]] = None) -> torch.Tensor:
     """RGB uint8 [H,W,3] -> float [3,H,W] in [0,1]."""
-    t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float() / 255.0
+    t = torch.from_numpy(_writable(img)).permute(2, 0, 1).float() / 255.0
     return t.to(device) if device is not None else t
+
+
+def _writable(img: np.ndarray) -> np.ndarray:
+    """``img`` contiguous and writeable (a copy only when needed): torch.from_numpy warns
+    on read-only arrays, e.g. ``np.asarray(Image.open(path))``."""
+    arr = np.ascontiguousarray(img)
+    return arr if arr.flags.writeable else arr.copy()

@@ -57,9 +57,9 @@ def guided_matches(kp_uv: np.ndarray, kp_desc: torch.Tensor, pt_uv: np.ndarray, 
     indices [Q], point indices [Q] and similarities [Q].
 
     ``backend``: "python" (a cKDTree query and batched dots, the reference), "cpp" (the
-    compiled extension: a grid of the points, rings of cells around each keypoint; 4096
-    keypoints x 45k points 38-50 -> 5-11 ms, ``benchmarks/matching_bench.py``) or "auto"
-    (cpp for float32 CPU descriptors where it loads).
+    compiled extension: a grid of the points, rings of cells around each keypoint, see
+    ``benchmarks/matching_bench.py``) or "auto" (cpp for float32 CPU descriptors where it
+    loads).
     """
     empty = np.zeros(0, np.int64)
     if len(kp_uv) == 0 or len(pt_uv) == 0:

@@ -1,14 +1,13 @@
 """2D-3D matching by cosine similarity of XFeat descriptors.
 
-Coarse: every query keypoint against the descriptor of every (matchable) Gaussian, in
-chunks, argmax per keypoint (the paper applies no ratio test or mutual check; both are
-optional here). Fine: query keypoints against a rendered feature map.
+Coarse: every query keypoint against the descriptor of every landmark (or matchable
+Gaussian), argmax per keypoint, with an optional Lowe ratio test (the paper applies
+none). Fine without landmarks: query keypoints against a rendered feature map.
 
 On CPU float32 tensors the search runs in the compiled extension
-(``gsplatloc.render.cpp_backend.nearest_top2``: one pass, no [K, N] similarity matrix;
-1000 x 75k 64-D descriptors 0.31 -> 0.073 s on 2 cores, the same matches,
-``benchmarks/matching_bench.py``); the PyTorch
-path is the reference and serves CUDA.
+(``gsplatloc.render.cpp_backend.nearest_top2``: one pass, no [K, N] similarity matrix,
+the same matches; ``benchmarks/matching_bench.py``); the PyTorch path is the reference
+and serves CUDA.
 """
 from __future__ import annotations
 
@@ -76,25 +75,20 @@ def nearest_neighbours(desc: torch.Tensor, targets: torch.Tensor, chunk: int = 8
     return arg, best, sec
 
 
-def match_descriptors(desc: torch.Tensor, targets: torch.Tensor, min_sim: float = -1.0,
-                      ratio: Optional[float] = None, mutual: bool = False, chunk: int = 8192,
-                      backend: Backend = "auto") -> Matches:
-    """Match query descriptors [K,D] to targets [N,D] (both unit norm) by cosine similarity.
-
-    Options (all off by default, as in the paper): ``min_sim`` similarity floor, Lowe's
-    ``ratio`` test on similarities ((1 - s1) < ratio (1 - s2)), ``mutual`` nearest check;
-    ``backend`` as in :func:`nearest_neighbours`.
+def match_descriptors(desc: torch.Tensor, targets: torch.Tensor, ratio: Optional[float] = None,
+                      chunk: int = 8192, backend: Backend = "auto") -> Matches:
+    """Match query descriptors [K,D] to targets [N,D] (both unit norm) by cosine similarity:
+    each keypoint's most similar target, kept with ``ratio`` only where it passes Lowe's
+    test on cosine distances ((1 - s1) < ratio (1 - s2)); ``backend`` as in
+    :func:`nearest_neighbours`.
     """
     if desc.shape[0] == 0 or targets.shape[0] == 0:
         e = torch.zeros(0, dtype=torch.long, device=desc.device)
         return Matches(e, e, torch.zeros(0, device=desc.device))
     arg, best, sec = nearest_neighbours(desc, targets, chunk, second=ratio is not None, backend=backend)
-    keep = best > min_sim
+    keep = best > -1.0  # any similarity: a best of -1 or less is no real match
     if ratio is not None:
         keep &= (1 - best) < ratio * (1 - sec)
-    if mutual:
-        back, _, _ = nearest_neighbours(targets[arg], desc, chunk, backend=backend)
-        keep &= back == torch.arange(desc.shape[0], device=desc.device)
     q = keep.nonzero()[:, 0]
     return Matches(q, arg[q], best[q])
 

@@ -11,21 +11,24 @@ from ..util.config import check_config
 from ..util.constants import REFERENCE_SIDE_PX
 
 
+#: RANSAC iterations at least, its stopping confidence and its random seed
+RANSAC_MIN_ITERATIONS, RANSAC_SUCCESS_PROB, RANSAC_SEED = 100, 0.9999, 0
+#: below this fraction of the matches as inliers a pose is refused
+MIN_INLIER_RATIO = 0.03
+
+
 @dataclass
 class PnPConfig:
-    max_reproj_error: float = 12.0  # pixels for a 640 px (longer side) image, scaled with the image size
-    scale_with_image: bool = True
-    max_iterations: int = 20_000  # the paper's RANSAC budget
-    min_iterations: int = 100
-    success_prob: float = 0.9999
-    min_inliers: int = 30  # below this the query is "not localized" ...
-    min_inlier_ratio: float = 0.08  # ... and below this fraction of the matches (noise gives ~4%)
-    seed: int = 0
+    max_reproj_error: float = 12.0
+    """RANSAC inlier threshold in pixels of a 640 px (longer side) image, scaled with the image size."""
+    max_iterations: int = 20_000
+    """RANSAC iterations at most (the paper's budget)."""
+    min_inliers: int = 20
+    """Below this many inliers the query is not localized."""
 
     def __post_init__(self) -> None:
-        check_config(self, integers=("max_iterations", "min_iterations", "min_inliers", "seed"),
-                     positive=("max_reproj_error", "max_iterations", "min_inliers"),
-                     nonnegative=("min_iterations",), unit=("success_prob", "min_inlier_ratio"))
+        check_config(self, integers=("max_iterations", "min_inliers"),
+                     positive=("max_reproj_error", "max_iterations", "min_inliers"))
 
 
 @dataclass
@@ -42,9 +45,9 @@ class PnPResult:
         return self.num_inliers / max(len(self.inliers), 1)
 
 
-def pixel_scale(cfg: PnPConfig, width: int, height: int) -> float:
+def pixel_scale(width: int, height: int) -> float:
     """Pixels of a width x height image per pixel of the thresholds (given at 640 px)."""
-    return max(width, height) / REFERENCE_SIDE_PX if cfg.scale_with_image else 1.0
+    return max(width, height) / REFERENCE_SIDE_PX
 
 
 def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, width: int, height: int,
@@ -60,10 +63,10 @@ def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, width: 
         return PnPResult(None, None, np.zeros(m, bool), 0, False, f"too few matches ({m} < {max(4, cfg.min_inliers)})")
     camera = {"model": "PINHOLE", "width": int(width), "height": int(height),
               "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
-    thr = cfg.max_reproj_error * pixel_scale(cfg, width, height)
+    thr = cfg.max_reproj_error * pixel_scale(width, height)
     ransac = {"max_reproj_error": float(thr), "max_iterations": int(cfg.max_iterations),
-              "min_iterations": int(min(cfg.min_iterations, cfg.max_iterations)),
-              "success_prob": float(cfg.success_prob), "seed": int(cfg.seed)}
+              "min_iterations": int(min(RANSAC_MIN_ITERATIONS, cfg.max_iterations)),
+              "success_prob": float(RANSAC_SUCCESS_PROB), "seed": int(RANSAC_SEED)}
     pose, info = poselib.estimate_absolute_pose(points2d, points3d, camera, ransac, {})
     inliers = np.asarray(info.get("inliers", []), dtype=bool)
     if inliers.shape != (m,):
@@ -71,7 +74,7 @@ def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, width: 
     n = int(inliers.sum())
     R = quat_to_rotmat(np.asarray(pose.q))
     t = np.asarray(pose.t, dtype=np.float64)
-    need = max(cfg.min_inliers, int(np.ceil(cfg.min_inlier_ratio * m)))
+    need = max(cfg.min_inliers, int(np.ceil(MIN_INLIER_RATIO * m)))
     if n < need or not np.all(np.isfinite(t)):
         return PnPResult(R, t, inliers, n, False, f"too few PnP inliers ({n} of {m} matches, need {need})")
     return PnPResult(R, t, inliers, n, True)

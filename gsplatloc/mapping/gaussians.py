@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..errors import MapError
+from ..render.sh import num_sh_bases
 from ..util import atomic_path, dumps_json
 from ..util.constants import SH_C0
 from .landmarks import LANDMARKS_FILE, Landmarks
@@ -53,10 +54,6 @@ def rgb_to_sh_dc(rgb: torch.Tensor) -> torch.Tensor:
 
 def sh_dc_to_rgb(dc: torch.Tensor) -> torch.Tensor:
     return dc * SH_C0 + 0.5
-
-
-def num_sh_bases(degree: int) -> int:
-    return (degree + 1) ** 2
 
 
 @dataclass
@@ -103,6 +100,14 @@ class GaussianMap:
     @property
     def sh_degree(self) -> int:
         return math.isqrt(self.sh.shape[1]) - 1
+
+    @property
+    def render_side(self) -> Optional[int]:
+        """Longer side (px) of the training renders, from map.json (None when unrecorded);
+        maps written before 1.0 record it as ``training.max_side``."""
+        training = self.meta.get("training", {}) or {}
+        side = training.get("render_side", training.get("max_side"))
+        return None if side is None else int(side)
 
     @property
     def descriptor_dim(self) -> int:

@@ -7,18 +7,20 @@ landmark is instead a point where XFeat actually fires in the mapping images:
 1. XFeat keypoints (top ``keypoints_per_view``) of every mapping image, at the map's
    feature resolution;
 2. lifted to 3D with the map's own rendered depth at that view (pixels with alpha >=
-   ``min_alpha`` and no depth edge in their 3x3 neighbourhood);
-3. verified in the ``neighbours`` mapping views closest to it: a view supports the
+   :data:`MIN_ALPHA` and no depth edge in their 3x3 neighbourhood);
+3. verified in the :data:`NEIGHBOURS` mapping views closest to it: a view supports the
    landmark when the point is in front of it, its rendered depth there agrees within
-   ``depth_tolerance`` (not occluded) and the view's dense XFeat descriptor at the
-   projection is similar (cosine >= ``min_support_similarity``); landmarks with fewer
-   than ``min_support`` supporting views are dropped (unstable detections, depth
-   outliers, moving objects);
+   :data:`DEPTH_TOLERANCE` (not occluded) and the view's dense XFeat descriptor at the
+   projection is similar (cosine >= :data:`MIN_SUPPORT_SIMILARITY`); landmarks with
+   fewer than :data:`MIN_SUPPORT` supporting views are dropped (unstable detections,
+   depth outliers, moving objects);
 4. descriptor = the normalised mean of the keypoint's own descriptor and the dense
    descriptors of its supporting views (fused over views);
-5. duplicates (the same point detected in several images) merged: within a voxel of
-   ``merge_px`` pixel-equivalents at the scene's median depth, landmarks whose
-   descriptors agree (cosine >= ``merge_similarity``) become one, positions averaged.
+5. with ``triangulate``, re-positioned by triangulation from the keypoints matched in
+   the supporting views (known poses) where that is well-posed and reprojects closely;
+6. duplicates (the same point detected in several images) merged: within a voxel of
+   :data:`MERGE_PX` pixel-equivalents at the scene's median depth, landmarks whose
+   descriptors agree (cosine >= :data:`MERGE_SIMILARITY`) become one, positions averaged.
 
 Stored beside the map as ``landmarks.npz`` (xyz float32 [M,3], desc float16 [M,64],
 support uint8 [M], triangulated uint8 [M]: 1 where the position comes from multi-view
@@ -44,33 +46,41 @@ from ..util.config import check_config
 
 LANDMARKS_FILE = "landmarks.npz"
 
+#: rendered opacity a keypoint's pixel needs to be lifted with the rendered depth
+MIN_ALPHA = 0.95
+#: relative depth spread allowed in the 3x3 neighbourhood of a lifted keypoint
+MAX_DEPTH_EDGE = 0.03
+#: mapping views (the nearest ones) a landmark is verified in
+NEIGHBOURS = 6
+#: relative agreement of a neighbour's rendered depth with the landmark's depth
+DEPTH_TOLERANCE = 0.03
+#: cosine a neighbour's dense descriptor needs to support a landmark
+MIN_SUPPORT_SIMILARITY = 0.75
+#: supporting views a landmark needs besides the one it was detected in
+MIN_SUPPORT = 1
+#: merge voxel size, in pixel-equivalents at the median landmark depth
+MERGE_PX = 2.0
+#: cosine two landmarks of a voxel need to be merged
+MERGE_SIMILARITY = 0.85
+#: px at 640: radius around a projection in which a neighbour's own keypoint is an observation
+MATCH_RADIUS_PX = 4.0
+#: cosine such a keypoint needs to be an observation
+MIN_KEYPOINT_SIMILARITY = 0.8
+#: px at 640: a triangulated position is kept when every observation reprojects within this
+MAX_REPROJ_PX = 2.0
+
 
 @dataclass
 class LandmarkConfig:
+    """What the landmarks of a map are made of."""
+
     keypoints_per_view: int = 2048
-    min_alpha: float = 0.95  # rendered opacity at the keypoint
-    max_depth_edge: float = 0.03  # relative depth spread in the 3x3 neighbourhood
-    neighbours: int = 6  # mapping views a landmark is verified in
-    depth_tolerance: float = 0.03  # relative: rendered depth vs the landmark's depth in a neighbour
-    min_support_similarity: float = 0.75
-    min_support: int = 1  # supporting views besides the one it was detected in
-    merge_px: float = 2.0
-    merge_similarity: float = 0.85
-    # triangulation: a neighbour's own XFeat keypoint within this radius (px at 640) of the
-    # projection, with a similar descriptor, is an observation; landmarks seen so in two
-    # or more views are triangulated with the known poses (sub-pixel keypoints instead of
-    # the rendered depth), kept when every observation reprojects within max_reproj_px
+    """XFeat keypoints detected per mapping image."""
     triangulate: bool = True
-    match_radius_px: float = 4.0
-    min_keypoint_similarity: float = 0.8
-    max_reproj_px: float = 2.0
+    """Triangulate landmarks seen as keypoints in two or more views (else: rendered depth only)."""
 
     def __post_init__(self) -> None:
-        check_config(self, integers=("keypoints_per_view", "neighbours", "min_support"),
-                     positive=("keypoints_per_view", "depth_tolerance", "merge_px", "max_depth_edge",
-                               "match_radius_px", "max_reproj_px"),
-                     nonnegative=("neighbours", "min_support"),
-                     unit=("min_alpha", "min_support_similarity", "merge_similarity", "min_keypoint_similarity"))
+        check_config(self, integers=("keypoints_per_view",), positive=("keypoints_per_view",))
 
 
 def stored_descriptors(desc: torch.Tensor) -> torch.Tensor:
@@ -150,14 +160,14 @@ class _View:
     kp_desc: torch.Tensor  # [P,D]
 
 
-def build_landmarks(gmap, frames: Sequence, extractor, max_side: int, config: Optional[LandmarkConfig] = None,
+def build_landmarks(gmap, frames: Sequence, extractor, feature_side: int, config: Optional[LandmarkConfig] = None,
                     progress: bool = True) -> Landmarks:
-    """Landmarks of ``gmap`` from the mapping ``frames`` (images resized to ``max_side``)."""
+    """Landmarks of ``gmap`` from the mapping ``frames`` (images resized to ``feature_side``)."""
     cfg = config or LandmarkConfig()
     t0 = time.time()
     views, xyz, desc, owner, uv = [], [], [], [], []
     for i, fr in enumerate(tqdm(frames, desc="landmarks", disable=not progress, dynamic_ncols=True)):
-        view, kp_xyz, kp_desc, kp_uv = _detect_and_lift(gmap, fr, extractor, max_side, cfg)
+        view, kp_xyz, kp_desc, kp_uv = _detect_and_lift(gmap, fr, extractor, feature_side, cfg)
         views.append(view)
         xyz.append(kp_xyz)
         desc.append(kp_desc)
@@ -168,10 +178,10 @@ def build_landmarks(gmap, frames: Sequence, extractor, max_side: int, config: Op
     support, fused, obs = _verify(views, xyz, desc, owner, cfg)
     tri = torch.zeros(len(xyz), dtype=torch.bool)
     if cfg.triangulate:
-        xyz, tri = _triangulate(views, xyz, owner, uv, obs, cfg)
-    keep = support >= cfg.min_support
+        xyz, tri = _triangulate(views, xyz, owner, uv, obs)
+    keep = support >= MIN_SUPPORT
     xyz, fused, support, tri = xyz[keep], fused[keep], support[keep], tri[keep]
-    xyz, fused, support, tri = _merge(xyz, fused, support, tri, views, cfg)
+    xyz, fused, support, tri = _merge(xyz, fused, support, tri, views)
     meta = {"detected": n_detected, "verified": int(keep.sum()), "triangulated": int(tri.sum()), "landmarks": len(xyz),
             "views": len(frames), "time_s": round(time.time() - t0, 1), "config": dataclasses.asdict(cfg)}
     # at the precision landmarks.npz stores: a map localizes the same in memory, right
@@ -179,12 +189,12 @@ def build_landmarks(gmap, frames: Sequence, extractor, max_side: int, config: Op
     return Landmarks(xyz, stored_descriptors(fused), support, meta, tri)
 
 
-def _detect_and_lift(gmap, frame, extractor, max_side: int, cfg: LandmarkConfig):
+def _detect_and_lift(gmap, frame, extractor, feature_side: int, cfg: LandmarkConfig):
     """One mapping view: its render (depth) and dense XFeat map, and its keypoints
     lifted to world points [P,3] with their descriptors [P,D] (valid depth only)."""
     from ..features import image_to_tensor
 
-    fr = frame.with_max_side(max_side)
+    fr = frame.with_max_side(feature_side)
     dev = gmap.means.device
     img = image_to_tensor(fr.load_image(), dev)
     K = torch.as_tensor(fr.camera.K, dtype=torch.float32, device=dev)
@@ -196,17 +206,17 @@ def _detect_and_lift(gmap, frame, extractor, max_side: int, cfg: LandmarkConfig)
     with torch.no_grad():
         out = gmap.render(vm, K, W, H)
         dense, kp = extractor.extract(img, cfg.keypoints_per_view)
-    depth = torch.where(out.alpha >= cfg.min_alpha, out.depth, torch.zeros_like(out.depth))
+    depth = torch.where(out.alpha >= MIN_ALPHA, out.depth, torch.zeros_like(out.depth))
     view = _View(K, R, t, W, H, depth, F.normalize(dense, dim=1), -(R.T @ t), kp.keypoints, kp.descriptors)
     uv = kp.keypoints
     ui = uv[:, 0].long().clamp(0, W - 1)
     vi = uv[:, 1].long().clamp(0, H - 1)
     d = depth[vi, ui]
-    # no depth edge: the 3x3 neighbourhood's depths within max_depth_edge of each other
+    # no depth edge: the 3x3 neighbourhood's depths within MAX_DEPTH_EDGE of each other
     dp = F.pad(depth[None, None], (1, 1, 1, 1), mode="replicate")
     lo = -F.max_pool2d(-dp, 3, stride=1)[0, 0]
     hi = F.max_pool2d(dp, 3, stride=1)[0, 0]
-    ok = (d > 0) & (lo[vi, ui] > 0) & ((hi[vi, ui] - lo[vi, ui]) <= cfg.max_depth_edge * d)
+    ok = (d > 0) & (lo[vi, ui] > 0) & ((hi[vi, ui] - lo[vi, ui]) <= MAX_DEPTH_EDGE * d)
     uv, d = uv[ok], d[ok]
     Xc = torch.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * d, (uv[:, 1] - K[1, 2]) / K[1, 1] * d, d], -1)
     Xw = (Xc - t) @ R  # R^T (Xc - t)
@@ -232,7 +242,7 @@ def _verify(views: list[_View], xyz: torch.Tensor, desc: torch.Tensor, owner: to
     keypoint observations [(landmark idx [Q], view j, keypoint uv [Q,2])] in them."""
     from ..features import sample_dense
 
-    nbrs = _neighbour_views(views, cfg.neighbours)
+    nbrs = _neighbour_views(views, NEIGHBOURS)
     support = torch.zeros(len(xyz), dtype=torch.long, device=xyz.device)
     acc = desc.clone().float()
     obs = []
@@ -247,38 +257,37 @@ def _verify(views: list[_View], xyz: torch.Tensor, desc: torch.Tensor, owner: to
         inside = (z > 0) & (u >= 0) & (u < v.width) & (w >= 0) & (w < v.height)
         ui, wi = u.long().clamp(0, v.width - 1), w.long().clamp(0, v.height - 1)
         dr = v.depth[wi, ui]
-        visible = inside & (dr > 0) & ((dr - z).abs() <= cfg.depth_tolerance * z)
+        visible = inside & (dr > 0) & ((dr - z).abs() <= DEPTH_TOLERANCE * z)
         if not visible.any():
             continue
         idx = cand[visible]
         uv = torch.stack([u[visible], w[visible]], -1)
         dj = sample_dense(v.dense, uv[None], v.width, v.height)[0].float()  # [P,D] unit
-        good = (dj * desc[idx].float()).sum(-1) >= cfg.min_support_similarity
+        good = (dj * desc[idx].float()).sum(-1) >= MIN_SUPPORT_SIMILARITY
         support[idx[good]] += 1
         acc.index_add_(0, idx[good], dj[good])
         if cfg.triangulate and good.any():
-            obs.append(_keypoint_observations(v, j, idx[good], uv[good], desc[idx[good]], cfg))
+            obs.append(_keypoint_observations(v, j, idx[good], uv[good], desc[idx[good]]))
     return support, F.normalize(acc, dim=-1), obs
 
 
-def _keypoint_observations(v: _View, j: int, idx: torch.Tensor, uv: torch.Tensor, desc: torch.Tensor,
-                           cfg: LandmarkConfig):
+def _keypoint_observations(v: _View, j: int, idx: torch.Tensor, uv: torch.Tensor, desc: torch.Tensor):
     """(landmark idx [Q], j, keypoint uv [Q,2]): for each projection uv [P,2], view j's own
-    keypoint within ``match_radius_px`` with the most similar descriptor (>= the floor)."""
-    r = cfg.match_radius_px * max(v.width, v.height) / 640.0
+    keypoint within :data:`MATCH_RADIUS_PX` with the most similar descriptor (>= the floor)."""
+    r = MATCH_RADIUS_PX * max(v.width, v.height) / 640.0
     dist = torch.cdist(uv.float(), v.kp_uv.float())  # [P,K]
     sim = desc.float() @ v.kp_desc.float().T
     sim = torch.where(dist <= r, sim, torch.full_like(sim, -2.0))
     best, arg = sim.max(1) if sim.shape[1] else (torch.full((len(uv),), -2.0), torch.zeros(len(uv), dtype=torch.long))
-    ok = best >= cfg.min_keypoint_similarity
+    ok = best >= MIN_KEYPOINT_SIMILARITY
     return idx[ok], j, v.kp_uv[arg[ok]]
 
 
-def _triangulate(views: list[_View], xyz: torch.Tensor, owner: torch.Tensor, uv: torch.Tensor, obs: list,
-                 cfg: LandmarkConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def _triangulate(views: list[_View], xyz: torch.Tensor, owner: torch.Tensor, uv: torch.Tensor,
+                 obs: list) -> tuple[torch.Tensor, torch.Tensor]:
     """Landmarks [M,3] re-positioned by linear triangulation from their own keypoint and
     the keypoint observations in other views (known poses), where the solution is
-    well-posed and reprojects within ``max_reproj_px`` everywhere; and which [M] bool."""
+    well-posed and reprojects within :data:`MAX_REPROJ_PX` everywhere; and which [M] bool."""
     M = len(xyz)
     A = torch.zeros(M, 3, 3, dtype=torch.float64)
     b = torch.zeros(M, 3, dtype=torch.float64)
@@ -320,7 +329,7 @@ def _triangulate(views: list[_View], xyz: torch.Tensor, owner: torch.Tensor, uv:
         err = torch.where(Xc[:, 2] > 0, err, torch.full_like(err, float("inf")))
         scale = 640.0 / max(views[0].width, views[0].height)
         worst = worst.scatter_reduce_(0, k, err * scale, reduce="amax")
-    ok = worst <= cfg.max_reproj_px
+    ok = worst <= MAX_REPROJ_PX
     out = xyz.clone()
     out[cand_idx[ok]] = X[ok].to(xyz.dtype)
     tri = torch.zeros(M, dtype=torch.bool)
@@ -328,9 +337,9 @@ def _triangulate(views: list[_View], xyz: torch.Tensor, owner: torch.Tensor, uv:
     return out, tri
 
 
-def _merge(xyz: torch.Tensor, desc: torch.Tensor, support: torch.Tensor, tri: torch.Tensor, views: list[_View],
-           cfg: LandmarkConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One landmark per voxel and descriptor cluster: in each voxel (``merge_px`` pixel
+def _merge(xyz: torch.Tensor, desc: torch.Tensor, support: torch.Tensor, tri: torch.Tensor,
+           views: list[_View]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One landmark per voxel and descriptor cluster: in each voxel (:data:`MERGE_PX` pixel
     equivalents at the median landmark depth) the best-supported landmark absorbs the
     others whose descriptors agree; the rest stay as they are. A merged landmark is
     triangulated [M] when all its members were."""
@@ -338,7 +347,7 @@ def _merge(xyz: torch.Tensor, desc: torch.Tensor, support: torch.Tensor, tri: to
         return xyz, desc, support, tri
     C = torch.stack([v.center for v in views])
     depth = float(torch.cdist(xyz, C).min(1).values.median())  # typical viewing distance
-    size = cfg.merge_px * depth / float(views[0].K[0, 0])
+    size = MERGE_PX * depth / float(views[0].K[0, 0])
     cell = torch.floor(xyz / max(size, 1e-9)).long()
     _, vox = torch.unique(cell, dim=0, return_inverse=True)
     order = torch.argsort(vox * (int(support.max()) + 1) - support)  # by voxel, best support first
@@ -347,7 +356,7 @@ def _merge(xyz: torch.Tensor, desc: torch.Tensor, support: torch.Tensor, tri: to
     first[1:] = vox_o[1:] != vox_o[:-1]
     rep_of_pos = torch.cummax(torch.where(first, torch.arange(len(order)), torch.zeros_like(order)), 0).values
     rep = order[rep_of_pos]  # the representative of each landmark's voxel
-    absorb = (desc[order] * desc[rep]).sum(-1) >= cfg.merge_similarity
+    absorb = (desc[order] * desc[rep]).sum(-1) >= MERGE_SIMILARITY
     absorb &= ~first
     target = torch.where(absorb, rep, order)  # absorbed ones go to their representative
     M = len(xyz)

@@ -70,8 +70,7 @@ def ssim(x: Tensor, y: Tensor, window: int = 11, backend: str = "auto") -> Tenso
     The image must be larger than ``window // 2`` in both directions (reflect padding).
     ``backend``: "torch" (:func:`_ssim_torch`, the reference), "cpp" (the compiled kernel
     ``csrc/ssim_cpu.cpp``: CPU, x the only input with a gradient) or "auto" (cpp where it
-    applies and the compiled backend loads). The training step's SSIM at 640x360: ~55-85
-    ms forward+backward in PyTorch (depthwise convolutions), 19-20 ms compiled (2 AVX2 cores).
+    applies and the compiled backend loads; several times faster than the PyTorch path).
     """
     if x.shape != y.shape or x.dim() != 3:
         raise ValueError(f"ssim needs two [H,W,C] images of one shape, got {tuple(x.shape)}, {tuple(y.shape)}")

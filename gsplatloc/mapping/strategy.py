@@ -2,11 +2,11 @@
 
 Every ``refine_every`` steps between ``refine_start`` and ``refine_stop``: Gaussians
 whose average view-space positional gradient (in NDC units, as the original 3DGS
-measures it) exceeds ``grow_grad2d`` are cloned when small (max scale <=
-``grow_scale3d`` x scene extent) or split in two when large; Gaussians with opacity
-below ``prune_opacity``, or too large in the world / on screen, are pruned. Every
-``reset_every`` steps opacities are clamped to ``reset_opacity``. Growth is bounded by a
-budget that rises linearly from the initial count to ``max_gaussians`` over the
+measures it) exceeds :data:`GROW_GRAD2D` are cloned when small (max scale <=
+:data:`GROW_SCALE3D` x scene extent) or split in two when large; Gaussians with opacity
+below :data:`PRUNE_OPACITY`, or too large in the world / on screen, are pruned. Every
+``reset_every`` steps opacities are clamped to :data:`RESET_OPACITY`. Growth is bounded
+by a budget that rises linearly from the initial count to ``max_gaussians`` over the
 refinement window (the strongest gradients are densified first). The optimiser's Adam
 moments follow every change (new Gaussians start with zero moments).
 """
@@ -21,20 +21,34 @@ import torch
 from ..geometry import quat_to_rotmat_torch
 from ..util.config import check_config
 
+#: average view-space gradient (NDC units) above which a Gaussian is densified
+GROW_GRAD2D = 0.0002
+#: x scene extent: densified Gaussians up to this max scale are cloned, larger ones split
+GROW_SCALE3D = 0.01
+#: Gaussians less opaque than this are pruned
+PRUNE_OPACITY = 0.005
+#: x scene extent: after the first opacity reset, Gaussians larger than this are pruned
+PRUNE_SCALE3D = 0.1
+#: screen radius / max(W, H): after the first opacity reset, larger Gaussians are pruned
+PRUNE_SCALE2D = 0.15
+#: the opacity reset clamps every opacity to this
+RESET_OPACITY = 0.01
+
 
 @dataclass
 class DensifyConfig:
+    """The densification schedule (steps) and budget."""
+
     refine_start: int = 500
+    """Densification starts after this step."""
     refine_stop: int = 15_000
+    """Densification stops at this step."""
     refine_every: int = 100
+    """Steps between densifications."""
     reset_every: int = 3_000
-    grow_grad2d: float = 0.0002
-    grow_scale3d: float = 0.01
-    prune_opacity: float = 0.005
-    prune_scale3d: float = 0.1
-    prune_scale2d: float = 0.15  # screen radius / max(W, H); only after the first reset
-    reset_opacity: float = 0.01
+    """Steps between opacity resets."""
     max_gaussians: int = 200_000
+    """Gaussian budget, reached at the end of the refinement window."""
 
     @staticmethod
     def for_iterations(iterations: int, max_gaussians: int = 200_000) -> "DensifyConfig":
@@ -53,10 +67,8 @@ class DensifyConfig:
 
     def __post_init__(self) -> None:
         check_config(self, integers=("refine_start", "refine_stop", "refine_every", "reset_every", "max_gaussians"),
-                     positive=("refine_every", "reset_every", "max_gaussians", "grow_grad2d", "grow_scale3d",
-                               "prune_scale3d", "prune_scale2d"),
-                     nonnegative=("refine_start", "refine_stop"),
-                     unit=("prune_opacity", "reset_opacity"))
+                     positive=("refine_every", "reset_every", "max_gaussians"),
+                     nonnegative=("refine_start", "refine_stop"))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -128,9 +140,9 @@ class DensifyStrategy:
         cfg = self.cfg
         n = params["means"].shape[0]
         avg = self.grad_accum / self.count.clamp_min(1)
-        high = avg > cfg.grow_grad2d
+        high = avg > GROW_GRAD2D
         max_scale = params["log_scales"].exp().max(dim=-1).values
-        small = max_scale <= cfg.grow_scale3d * self.extent
+        small = max_scale <= GROW_SCALE3D * self.extent
         clone = high & small
         split = high & ~small
         # the Gaussian budget grows linearly over the refinement window, so growth keeps
@@ -154,10 +166,10 @@ class DensifyStrategy:
 
         # prune (decided on the current set): transparent, or after the first opacity
         # reset, huge in the world or on screen
-        prune = torch.sigmoid(params["opacity_logits"]) < cfg.prune_opacity
+        prune = torch.sigmoid(params["opacity_logits"]) < PRUNE_OPACITY
         if step > cfg.reset_every:
-            prune |= max_scale > cfg.prune_scale3d * self.extent
-            prune |= self.max_radii > cfg.prune_scale2d
+            prune |= max_scale > PRUNE_SCALE3D * self.extent
+            prune |= self.max_radii > PRUNE_SCALE2D
         prune &= ~clone  # a Gaussian being cloned is wanted where it is
 
         new = {}
@@ -184,7 +196,7 @@ class DensifyStrategy:
 
     @torch.no_grad()
     def _reset_opacity(self, params: dict, optimizer) -> None:
-        cap = math.log(self.cfg.reset_opacity / (1 - self.cfg.reset_opacity))
+        cap = math.log(RESET_OPACITY / (1 - RESET_OPACITY))
         p = params["opacity_logits"]
         p.data.clamp_(max=cap)
         st = optimizer.state.get(p)

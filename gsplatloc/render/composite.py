@@ -22,6 +22,7 @@ when they fit ``STORE_BUDGET_BYTES`` and recomputed otherwise.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -97,7 +98,7 @@ def _coefficients_backward(dk: Tensor, g: Tensor, centers: Tensor) -> Tensor:
 
 def _weights(k: Tensor, basis: Tensor, cut: float) -> tuple[Tensor, Tensor]:
     """Weights w [B,P,L] and the alphas in use [B,P,L] (0 where skipped or dropped)."""
-    # bmm with an expanded basis is ~3x faster than a broadcasting matmul on CPU
+    # bmm with an expanded basis: a broadcasting matmul is much slower on CPU
     alpha = torch.bmm(basis.expand(k.shape[0], -1, -1), k)
     alpha.clamp_(min=_LOG_ALPHA_FLOOR).exp_()
     alpha.clamp_(max=ALPHA_MAX)
@@ -172,77 +173,113 @@ def _forward_impl(means2d: Tensor, conics: Tensor, opacities: Tensor, base_vals:
     return base_img, feat_img, sub_out, saved
 
 
+@dataclass
+class _Backward:
+    """What every chunk of one backward pass reads, and the accumulators it adds to."""
+
+    st: _Setup
+    base_vals: Tensor  # [M,5]
+    feat_vals: Tensor  # [M,D]
+    basis: Tensor  # [P,6]
+    basis_t: Tensor  # [6,P]
+    cut: float
+    packed: Tensor | None  # [N,6] when a chunk's forward tensors must be recomputed
+    gb5: Tensor  # base image gradient as [BY,block,BX,block,5]
+    gf5: Tensor | None  # feature image gradient as blocks (mode "full")
+    g_sub: Tensor | None  # [S+1,D] subset gradient with a zero padding row (mode "subset")
+    d_small: Tensor  # [M,6+5] d(mx, my, a, b, c, log o) and d(base values)
+    d_feats: Tensor  # [M,D]
+
+
 def _backward_impl(means2d: Tensor, conics: Tensor, opacities: Tensor, base_vals: Tensor,
                    feat_vals: Tensor, st: _Setup, saved: list | None, g_base: Tensor,
                    g_feat: Tensor | None):
     """g_base: [Hp,Wp,5] gradient of the padded base image; g_feat: [Hp,Wp,D] (mode
-    "full") or [P,D] (mode "subset") or None.
-
-    Long by design: one reverse pass whose steps share per-chunk tensors; split, each step would take a dozen arguments."""
+    "full") or [P,D] (mode "subset") or None. Returns the gradients of means2d [M,2],
+    conics [M,3], opacities [M], base_vals [M,5] and feat_vals [M,D]."""
     plan = st.plan
     dtype, device = base_vals.dtype, base_vals.device
     m = base_vals.shape[0]
     n_feat = feat_vals.shape[1]
-    bs, ppb = plan.block, plan.pixels_per_block
     # one accumulator for d(mx, my, a, b, c, log o) and d(base values): one index_add
     d_small = base_vals.new_zeros(m, 6 + BASE_CHANNELS)
     d_feats = feat_vals.new_zeros(m, n_feat)
     use_feats = st.mode != "none" and n_feat > 0 and g_feat is not None
     if plan.chunks:
-        basis = _pixel_basis(bs, dtype, device)
-        basis_t = basis.transpose(0, 1).contiguous()
-        cut = _alpha_cut(dtype)
-        packed = _pack(means2d, conics, opacities) if saved is None or None in saved else None
-        gb5 = _block_view(g_base, plan)
-        gf5 = _block_view(g_feat, plan) if use_feats and st.mode == "full" else None
+        basis = _pixel_basis(plan.block, dtype, device)
         g_sub = None
         if use_feats and st.mode == "subset":  # a zero row for the padding entries
             g_sub = torch.cat([g_feat, g_feat.new_zeros(1, n_feat)], dim=0)
+        bw = _Backward(st, base_vals, feat_vals, basis, basis.transpose(0, 1).contiguous(), _alpha_cut(dtype),
+                       _pack(means2d, conics, opacities) if saved is None or None in saved else None,
+                       _block_view(g_base, plan),
+                       _block_view(g_feat, plan) if use_feats and st.mode == "full" else None,
+                       g_sub, d_small, d_feats)
         for ci, ch in enumerate(plan.chunks):
-            b_, l_ = ch.ids.shape
-            entry = saved[ci] if saved is not None else None
-            if entry is not None:
-                w, alpha, k, rows6 = entry
-                saved[ci] = None  # release as we go (a second backward recomputes)
-            else:
-                k, rows6 = _coefficients(ch.ids, ch.pad, ch.centers, packed)
-                w, alpha = _weights(k, basis, cut)
-            flat = ch.ids.reshape(-1)
-            v = base_vals.index_select(0, flat).view(b_, l_, BASE_CHANNELS)
-            go = gb5[ch.block_y, :, ch.block_x].reshape(b_, ppb, BASE_CHANNELS)
-            gw = torch.bmm(go, v.transpose(1, 2))  # dL/dw [B,P,L]
-            wt = w.transpose(1, 2)
-            d_v = torch.bmm(go.transpose(1, 2), w).transpose(1, 2)  # [B,L,5]
-            if use_feats:
-                f = feat_vals.index_select(0, flat).view(b_, l_, n_feat)
-                if gf5 is not None:
-                    gof = gf5[ch.block_y, :, ch.block_x].reshape(b_, ppb, n_feat)
-                    gw.baddbmm_(gof, f.transpose(1, 2))
-                    d_feats.index_add_(0, flat, torch.bmm(wt, gof).view(-1, n_feat))
-                elif st.subsets[ci] is not None:
-                    sc = st.subsets[ci]
-                    rows = sc.rows.reshape(-1)
-                    wsub = w.view(b_ * ppb, l_).index_select(0, rows).view(*sc.rows.shape, l_)
-                    gs = g_sub.index_select(0, sc.dest.reshape(-1)).view(*sc.rows.shape, n_feat)
-                    d_feats.index_add_(0, flat, torch.bmm(wsub.transpose(1, 2), gs)
-                                       .view(-1, n_feat))
-                    gw.view(b_ * ppb, l_).index_add_(
-                        0, rows, torch.bmm(gs, f.transpose(1, 2)).view(-1, l_))
-            # dL/dlog(alpha) = w g - alpha / (1 - alpha) * suffix_sum(w g); 0 if clamped
-            wg = gw.mul_(w)
-            suffix = torch.cumsum(wg, dim=-1)
-            torch.sub(wg.sum(-1, keepdim=True), suffix, out=suffix)
-            rho = torch.rsub(alpha, 1.0)
-            torch.div(alpha, rho, out=rho)
-            unclamped = torch.empty_like(alpha)
-            torch.ne(alpha, ALPHA_MAX, out=unclamped)
-            dla = wg.addcmul_(suffix, rho, value=-1.0).mul_(unclamped)
-            dk = torch.bmm(basis_t.expand(b_, -1, -1), dla)  # [B,6,L]
-            d_pair = torch.cat([_coefficients_backward(dk, rows6, ch.centers), d_v], dim=-1)
-            d_small.index_add_(0, flat, d_pair.view(-1, 6 + BASE_CHANNELS))
+            _backward_chunk(bw, saved, ci, ch, use_feats)
     # d/dlog(o) -> d/do (Gaussians in the lists have o >= 1/255; the others get 0)
     d_opac = d_small[:, 5] / opacities.clamp_min(ALPHA_MIN)
     return d_small[:, 0:2], d_small[:, 2:5], d_opac, d_small[:, 6:], d_feats
+
+
+def _backward_chunk(bw: _Backward, saved: list | None, ci: int, ch, use_feats: bool) -> None:
+    """Add chunk ``ci``'s share to ``bw.d_small`` and ``bw.d_feats``; its saved forward
+    tensors are released as they are used (a second backward recomputes them)."""
+    b_, l_ = ch.ids.shape
+    ppb = bw.st.plan.pixels_per_block
+    entry = saved[ci] if saved is not None else None
+    if entry is not None:
+        w, alpha, k, rows6 = entry
+        saved[ci] = None
+    else:
+        k, rows6 = _coefficients(ch.ids, ch.pad, ch.centers, bw.packed)
+        w, alpha = _weights(k, bw.basis, bw.cut)
+    flat = ch.ids.reshape(-1)
+    v = bw.base_vals.index_select(0, flat).view(b_, l_, BASE_CHANNELS)
+    go = bw.gb5[ch.block_y, :, ch.block_x].reshape(b_, ppb, BASE_CHANNELS)
+    gw = torch.bmm(go, v.transpose(1, 2))  # dL/dw [B,P,L]
+    d_v = torch.bmm(go.transpose(1, 2), w).transpose(1, 2)  # [B,L,5]
+    if use_feats:
+        _feature_backward(bw, ci, ch, w, gw, flat)
+    dla = _dlog_alpha(gw, w, alpha)
+    dk = torch.bmm(bw.basis_t.expand(b_, -1, -1), dla)  # [B,6,L]
+    d_pair = torch.cat([_coefficients_backward(dk, rows6, ch.centers), d_v], dim=-1)
+    bw.d_small.index_add_(0, flat, d_pair.view(-1, 6 + BASE_CHANNELS))
+
+
+def _feature_backward(bw: _Backward, ci: int, ch, w: Tensor, gw: Tensor, flat: Tensor) -> None:
+    """The feature channels of chunk ``ci``: adds their part of dL/dw to ``gw`` [B,P,L]
+    (in place) and d(features) to ``bw.d_feats``."""
+    b_, l_ = ch.ids.shape
+    ppb = bw.st.plan.pixels_per_block
+    n_feat = bw.feat_vals.shape[1]
+    f = bw.feat_vals.index_select(0, flat).view(b_, l_, n_feat)
+    if bw.gf5 is not None:
+        gof = bw.gf5[ch.block_y, :, ch.block_x].reshape(b_, ppb, n_feat)
+        gw.baddbmm_(gof, f.transpose(1, 2))
+        bw.d_feats.index_add_(0, flat, torch.bmm(w.transpose(1, 2), gof).view(-1, n_feat))
+    elif bw.st.subsets[ci] is not None:
+        sc = bw.st.subsets[ci]
+        rows = sc.rows.reshape(-1)
+        wsub = w.view(b_ * ppb, l_).index_select(0, rows).view(*sc.rows.shape, l_)
+        gs = bw.g_sub.index_select(0, sc.dest.reshape(-1)).view(*sc.rows.shape, n_feat)
+        bw.d_feats.index_add_(0, flat, torch.bmm(wsub.transpose(1, 2), gs)
+                              .view(-1, n_feat))
+        gw.view(b_ * ppb, l_).index_add_(
+            0, rows, torch.bmm(gs, f.transpose(1, 2)).view(-1, l_))
+
+
+def _dlog_alpha(gw: Tensor, w: Tensor, alpha: Tensor) -> Tensor:
+    """dL/dlog(alpha) [B,P,L] = w g - alpha / (1 - alpha) * suffix_sum(w g), 0 where the
+    alpha clamp is active; ``gw`` (dL/dw) is overwritten."""
+    wg = gw.mul_(w)
+    suffix = torch.cumsum(wg, dim=-1)
+    torch.sub(wg.sum(-1, keepdim=True), suffix, out=suffix)
+    rho = torch.rsub(alpha, 1.0)
+    torch.div(alpha, rho, out=rho)
+    unclamped = torch.empty_like(alpha)
+    torch.ne(alpha, ALPHA_MAX, out=unclamped)
+    return wg.addcmul_(suffix, rho, value=-1.0).mul_(unclamped)
 
 
 class _Composite(torch.autograd.Function):

@@ -139,9 +139,9 @@ def rasterize_gsplat(means: Tensor, quats: Tensor, scales: Tensor, opacities: Te
 
 def _render(means, quats, scales, opacities, colors, viewmat, K, width, height, features, background, sh_degree,
             feature_pixels, near_plane, far_plane, eps2d):
-    """Long by design: the argument packing for one gsplat call, in gsplat's order."""
-    from gsplat import (fully_fused_projection, isect_offset_encode, isect_tiles, rasterize_to_pixels,
-                        spherical_harmonics)
+    """:func:`rasterize_gsplat` on the current CUDA device: gsplat's projection, tile
+    intersection and rasterization, arguments packed in gsplat's order."""
+    from gsplat import fully_fused_projection, isect_offset_encode, isect_tiles, rasterize_to_pixels
 
     dev = means.device
     f32 = torch.float32
@@ -160,13 +160,7 @@ def _render(means, quats, scales, opacities, colors, viewmat, K, width, height, 
     R, t = vm[:3, :3], vm[:3, 3]
     z = means_ @ R[2] + t[2]  # [N] camera depth of every centre (differentiable)
 
-    if sh_degree is None:
-        rgb_g = colors.to(f32)
-    else:
-        cam_center = -(R.transpose(0, 1) @ t)
-        sh = spherical_harmonics(sh_degree, means_ - cam_center, colors.to(f32), masks=visible)
-        rgb_g = torch.clamp_min(sh + 0.5, 0.0)
-
+    rgb_g = _gaussian_rgb(means_, colors, R, t, sh_degree, visible)
     tiles_w = math.ceil(width / TILE_SIZE)
     tiles_h = math.ceil(height / TILE_SIZE)
     _, isect_ids, flatten_ids = isect_tiles(means2d[None].detach(), radii2, depths_g, TILE_SIZE, tiles_w,
@@ -185,17 +179,38 @@ def _render(means, quats, scales, opacities, colors, viewmat, K, width, height, 
 
     feats = None
     if features is not None:
-        d = int(features.shape[1])
-        if d == 0:
-            shape = (int(feature_pixels.shape[0]), 0) if feature_pixels is not None else (height, width, 0)
-            feats = torch.zeros(shape, device=dev, dtype=f32)
-        else:
-            fimg, _ = rasterize_to_pixels(m2b, conics, features.to(f32)[None], opb, width, height, TILE_SIZE,
-                                          offsets, flatten_ids, packed=False)
-            feats = fimg[0]
-            if feature_pixels is not None:
-                feats = feats.reshape(-1, d).index_select(0, feature_pixels.to(dev))
-
+        feats = _render_features(m2b, conics, opb, features, feature_pixels, width, height, offsets, flatten_ids)
     return RenderOutput(rgb=rgb, features=feats, depth=depth, alpha=alpha,
                         radii=_radii_3sigma(conics[0], visible), visible=visible,
                         means2d=means2d, depths=z)
+
+
+def _gaussian_rgb(means: Tensor, colors: Tensor, R: Tensor, t: Tensor, sh_degree: Optional[int],
+                  visible: Tensor) -> Tensor:
+    """[N,3] float32 RGB per Gaussian: the colours, or gsplat's SH towards the camera
+    centre of world-to-camera (R [3,3], t [3]), max(SH + 0.5, 0)."""
+    from gsplat import spherical_harmonics
+
+    if sh_degree is None:
+        return colors.to(torch.float32)
+    cam_center = -(R.transpose(0, 1) @ t)
+    sh = spherical_harmonics(sh_degree, means - cam_center, colors.to(torch.float32), masks=visible)
+    return torch.clamp_min(sh + 0.5, 0.0)
+
+
+def _render_features(m2b: Tensor, conics: Tensor, opb: Tensor, features: Tensor, feature_pixels: Optional[Tensor],
+                     width: int, height: int, offsets: Tensor, flatten_ids: Tensor) -> Tensor:
+    """Features [H,W,D] (or [P,D] at ``feature_pixels``) composited by gsplat over the
+    tile lists of the colour pass (m2b [1,N,2], conics [1,N,3], opb [1,N])."""
+    from gsplat import rasterize_to_pixels
+
+    dev, d = m2b.device, int(features.shape[1])
+    if d == 0:
+        shape = (int(feature_pixels.shape[0]), 0) if feature_pixels is not None else (height, width, 0)
+        return torch.zeros(shape, device=dev, dtype=torch.float32)
+    fimg, _ = rasterize_to_pixels(m2b, conics, features.to(torch.float32)[None], opb, width, height, TILE_SIZE,
+                                  offsets, flatten_ids, packed=False)
+    feats = fimg[0]
+    if feature_pixels is not None:
+        feats = feats.reshape(-1, d).index_select(0, feature_pixels.to(dev))
+    return feats

@@ -88,8 +88,6 @@ def project_gaussians(
 
     Returns:
         A :class:`Projection`.
-
-    Long by design: half of it is this docstring; the body is one linear EWA pipeline.
     """
     R = viewmat[:3, :3]
     t = viewmat[:3, 3]
@@ -98,23 +96,9 @@ def project_gaussians(
     in_depth = (z > near_plane) & (z < far_plane)
     z_safe = torch.where(in_depth, z, torch.ones_like(z))
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-
-    # perspective Jacobian with the 3DGS clamp of the tangents
-    tan_fovx = 0.5 * width / fx
-    tan_fovy = 0.5 * height / fy
-    lim_x_pos = (width - cx) / fx + 0.3 * tan_fovx
-    lim_x_neg = cx / fx + 0.3 * tan_fovx
-    lim_y_pos = (height - cy) / fy + 0.3 * tan_fovy
-    lim_y_neg = cy / fy + 0.3 * tan_fovy
     xz = x / z_safe
     yz = y / z_safe
-    tx = z_safe * torch.minimum(torch.maximum(xz, -lim_x_neg), lim_x_pos)
-    ty = z_safe * torch.minimum(torch.maximum(yz, -lim_y_neg), lim_y_pos)
-    rz = 1.0 / z_safe
-    zeros = torch.zeros_like(z)
-    J = torch.stack(
-        [fx * rz, zeros, -fx * tx * rz * rz, zeros, fy * rz, -fy * ty * rz * rz], dim=-1
-    ).reshape(-1, 2, 3)
+    J = _ewa_jacobian(xz, yz, z_safe, K, width, height)
 
     cov3d = quat_scale_to_covar(quats, scales)
     cov_cam = R @ cov3d @ R.transpose(0, 1)  # [N,3,3]
@@ -129,15 +113,41 @@ def project_gaussians(
 
     means2d = torch.stack([fx * xz + cx, fy * yz + cy], dim=-1)
     means2d = torch.where(in_depth[:, None], means2d, torch.zeros_like(means2d))
-
-    with torch.no_grad():
-        mid = 0.5 * (a + c)
-        lam = mid + torch.sqrt((mid * mid - det).clamp_min(0.1))  # as 3DGS
-        radius = torch.ceil(3.0 * torch.sqrt(lam.clamp_min(0)))
-        mx, my = means2d[:, 0], means2d[:, 1]
-        on_image = (
-            (mx + radius > 0) & (mx - radius < width) & (my + radius > 0) & (my - radius < height)
-        )
-        visible = ok & (radius > 0) & on_image & torch.isfinite(radius)
-        radii = torch.where(visible, radius, torch.zeros_like(radius)).to(torch.int32)
+    radii, visible = _screen_radii(a, c, det, ok, means2d, width, height)
     return Projection(means2d=means2d, conics=conics, depths=z, radii=radii, visible=visible)
+
+
+def _ewa_jacobian(xz: Tensor, yz: Tensor, z: Tensor, K: Tensor, width: int, height: int) -> Tensor:
+    """[N,2,3] perspective Jacobian at the centres (x/z = ``xz``, y/z = ``yz``, depth ``z``
+    [N]), with the tangents clamped to 1.3x the half field of view as 3DGS does."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    tan_fovx = 0.5 * width / fx
+    tan_fovy = 0.5 * height / fy
+    lim_x_pos = (width - cx) / fx + 0.3 * tan_fovx
+    lim_x_neg = cx / fx + 0.3 * tan_fovx
+    lim_y_pos = (height - cy) / fy + 0.3 * tan_fovy
+    lim_y_neg = cy / fy + 0.3 * tan_fovy
+    tx = z * torch.minimum(torch.maximum(xz, -lim_x_neg), lim_x_pos)
+    ty = z * torch.minimum(torch.maximum(yz, -lim_y_neg), lim_y_pos)
+    rz = 1.0 / z
+    zeros = torch.zeros_like(z)
+    return torch.stack(
+        [fx * rz, zeros, -fx * tx * rz * rz, zeros, fy * rz, -fy * ty * rz * rz], dim=-1
+    ).reshape(-1, 2, 3)
+
+
+@torch.no_grad()
+def _screen_radii(a: Tensor, c: Tensor, det: Tensor, ok: Tensor, means2d: Tensor, width: int,
+                  height: int) -> tuple[Tensor, Tensor]:
+    """(radii [N] int32, visible [N] bool): 3 sigma of the 2D covariance's major axis
+    (a, c, det [N]), 0 where culled (``ok`` false, or the disc misses the image)."""
+    mid = 0.5 * (a + c)
+    lam = mid + torch.sqrt((mid * mid - det).clamp_min(0.1))  # as 3DGS
+    radius = torch.ceil(3.0 * torch.sqrt(lam.clamp_min(0)))
+    mx, my = means2d[:, 0], means2d[:, 1]
+    on_image = (
+        (mx + radius > 0) & (mx - radius < width) & (my + radius > 0) & (my - radius < height)
+    )
+    visible = ok & (radius > 0) & on_image & torch.isfinite(radius)
+    radii = torch.where(visible, radius, torch.zeros_like(radius)).to(torch.int32)
+    return radii, visible

@@ -32,7 +32,6 @@ from torch import Tensor
 
 from ..errors import GsplatlocError
 from .composite import ALPHA_MIN, composite
-from . import cpp_backend
 from .cpp_backend import composite_cpp, cpp_status, project_cpp
 from .gsplat_backend import gsplat_status, rasterize_gsplat
 from .output import RenderOutput
@@ -163,13 +162,11 @@ def rasterize(
     K: Tensor,
     width: int,
     height: int,
-    features: Tensor | None = None,
-    background: Tensor | None = None,
+    features: Tensor | None = None, background: Tensor | None = None,
     *,
     sh_degree: int | None = None,
     feature_pixels: Tensor | None = None,
-    near_plane: float = 0.01,
-    far_plane: float = 1e10,
+    near_plane: float = 0.01, far_plane: float = 1e10,
     eps2d: float = 0.3,
     backend: str = "auto",
 ) -> RenderOutput:
@@ -194,16 +191,13 @@ def rasterize(
             composited at these pixels only and ``out.features`` is [P,D].
         near_plane, far_plane: depth range; Gaussians outside are culled.
         eps2d: dilation added to the diagonal of every 2D covariance (pixels^2).
-        backend: "auto" | "torch" | "cpp" | "gsplat" (see :func:`resolve_backend`):
-            "auto" picks gsplat's CUDA kernels for CUDA tensors when gsplat is installed
-            and its extension loads, the compiled CPU backend for CPU tensors when it
-            builds, else the PyTorch backend. torch and cpp agree to float rounding; the
-            differences of gsplat are listed in :mod:`gsplatloc.render.gsplat_backend`.
+        backend: "auto" | "torch" | "cpp" | "gsplat" (see :func:`resolve_backend`). torch
+            and cpp agree to float rounding; the differences of gsplat are listed in
+            :mod:`gsplatloc.render.gsplat_backend`.
 
     Returns:
         :class:`RenderOutput` (rgb [H,W,3], features [H,W,D] | [P,D] | None,
         depth [H,W], alpha [H,W], radii [N], visible [N], means2d [N,2], depths [N]).
-    Long by design: most of it is this docstring, the contract of the function.
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
@@ -236,15 +230,14 @@ def _rasterize_local(means, quats, scales, opacities, colors, viewmat, K, width,
     """The torch and cpp backends: projection and SH colours, then compositing.
 
     cpp projects and evaluates the colours in compiled code too (``project_cpp``) unless
-    viewmat or K requires grad (the compiled pass has no gradient for them) or
-    ``cpp_backend.FUSED_PROJECTION`` is off; otherwise both are torch autograd.
+    viewmat or K requires grad (the compiled pass has no gradient for them); otherwise
+    both are torch autograd.
     """
     dtype = means.dtype
     K = K.to(dtype)
     viewmat = viewmat.to(dtype)
     opacities = opacities.to(dtype)
-    if use_cpp and cpp_backend.FUSED_PROJECTION and not (viewmat.requires_grad
-                                                         or K.requires_grad):
+    if use_cpp and not (viewmat.requires_grad or K.requires_grad):
         proj, rgb_g = project_cpp(means, quats, scales, colors, viewmat, K, width, height,
                                   sh_degree=sh_degree, near_plane=near_plane,
                                   far_plane=far_plane, eps2d=eps2d)

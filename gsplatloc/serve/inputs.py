@@ -8,11 +8,13 @@ from __future__ import annotations
 import io
 import re
 import warnings
-from typing import Optional
+from contextlib import contextmanager
+from typing import Iterator, Optional
 
 import numpy as np
 
-from ..errors import GsplatlocError
+from ..data import intrinsics
+from ..errors import GsplatlocError, SceneError
 from ..geometry import quat_to_rotmat
 
 #: image formats accepted (Pillow's names; MPO is how Pillow names many phone JPEGs)
@@ -32,36 +34,32 @@ class BadRequest(Exception):
         return str(self)
 
 
-def parse_numbers(text: Optional[str], n: int, field: str, example: str) -> np.ndarray:
-    """``n`` finite numbers separated by commas (spaces allowed)."""
-    if text is None or not str(text).strip():
-        raise BadRequest(f"missing form field {field!r} ({example})")
-    parts = [p for p in re.split(r"[,\s]+", str(text).strip()) if p]
+@contextmanager
+def _as_bad_request() -> Iterator[None]:
+    """Turn a :class:`SceneError` of the shared parsers into a 400 with the same line."""
     try:
-        vals = np.array([float(p) for p in parts], dtype=np.float64)
-    except ValueError:
-        raise BadRequest(f"{field} must be {n} comma-separated numbers ({example}), got {_short(text)!r}") from None
-    if len(vals) != n:
-        raise BadRequest(f"{field} must be {n} comma-separated numbers ({example}), got {len(vals)}")
-    if not np.all(np.isfinite(vals)):
-        raise BadRequest(f"{field} must be finite numbers, got {_short(text)!r}")
-    return vals
+        yield
+    except SceneError as e:
+        raise BadRequest(str(e)) from None
+
+
+def parse_numbers(text: Optional[str], n: int, field: str, example: str) -> np.ndarray:
+    """``n`` finite numbers [n] separated by commas (spaces allowed); else a 400."""
+    with _as_bad_request():
+        return intrinsics.parse_numbers(text, n, field, example)
 
 
 def parse_intrinsics(text: Optional[str]) -> np.ndarray:
-    """``"fx,fy,cx,cy"`` (pixels of the uploaded image, COLMAP convention) -> K [3,3]."""
-    fx, fy, cx, cy = parse_numbers(text, 4, "intrinsics", "fx,fy,cx,cy in pixels")
-    if fx <= 0 or fy <= 0:
-        raise BadRequest(f"intrinsics: focal lengths must be positive, got fx={fx:g}, fy={fy:g}")
-    if cx <= 0 or cy <= 0:
-        raise BadRequest(f"intrinsics: the principal point must be positive, got cx={cx:g}, cy={cy:g}")
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    """The ``intrinsics`` field ``"fx,fy,cx,cy"`` -> K [3,3], by the rule of
+    :func:`gsplatloc.data.intrinsics.parse_intrinsics`; else a 400."""
+    with _as_bad_request():
+        return intrinsics.parse_intrinsics(text, field="intrinsics")
 
 
 def check_principal_point(K: np.ndarray, width: int, height: int) -> None:
-    if not (0 < K[0, 2] < width and 0 < K[1, 2] < height):
-        raise BadRequest(f"intrinsics: principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside the "
-                         f"{width}x{height} image (intrinsics for another image size?)")
+    """400 unless K's principal point lies inside the ``width`` x ``height`` upload."""
+    with _as_bad_request():
+        intrinsics.check_intrinsics(K, (width, height))
 
 
 def parse_prior(qvec: Optional[str], tvec: Optional[str]) -> Optional[tuple[np.ndarray, np.ndarray]]:

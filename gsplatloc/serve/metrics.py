@@ -7,6 +7,12 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, G
 
 STAGE_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 REQUEST_BUCKETS = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0, 1.5, 2.5, 5.0, 10.0, 30.0, 60.0)
+_OUTCOMES = {400: "bad_request", 413: "too_large", 415: "bad_request", 503: "queue_full", 504: "timeout"}
+
+
+def outcome_label(status: int) -> str:
+    """The ``outcome`` label of an error answer with HTTP ``status``."""
+    return _OUTCOMES.get(status, "error" if status >= 500 else "bad_request")
 
 
 class Metrics:

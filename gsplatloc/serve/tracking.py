@@ -36,8 +36,7 @@ DEFAULT_TRACK_NCC = 0.5
 #: last pose keeps the velocity history (the track was lost, the camera did not jump)
 MAX_STEP_EXTENT, MAX_STEP_DEG = 0.1, 10.0
 #: a tracked pose must also score at least the session's reference NCC (the best since
-#: its last relocalization) minus this: measured on the generated room at 640 px, right
-#: poses score 0.92-0.95 and poses drifting 0.3-1.3 m off still 0.52-0.64, above 0.5
+#: its last relocalization) minus this: a drifting pose can still pass the fixed threshold
 TRACK_NCC_DROP = 0.15
 
 

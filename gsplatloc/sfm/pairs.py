@@ -1,6 +1,6 @@
-"""Which images structure from motion matches: the image list, the ``auto`` matcher choice
-(exhaustive or sequential) and the sequential pair list with loop pairs (see
-:mod:`gsplatloc.sfm.pipeline`, step 3)."""
+"""Which images structure from motion matches: the ``auto`` matcher choice (exhaustive or
+sequential) and the sequential pair list with loop pairs (see :mod:`gsplatloc.sfm.pipeline`,
+step 3)."""
 from __future__ import annotations
 
 import re
@@ -11,22 +11,12 @@ import numpy as np
 
 from ..errors import SceneError
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
 SEQUENTIAL_MIN_IMAGES = 40
 Matcher = Literal["auto", "exhaustive", "sequential"]
 MATCHERS: tuple[str, ...] = get_args(Matcher)
 
-__all__ = ["IMAGE_EXTENSIONS", "MATCHERS", "Matcher", "SEQUENTIAL_MIN_IMAGES", "list_images",
-           "is_numbered_sequence", "choose_matcher", "sequential_pairs"]
-
-
-def list_images(folder: Path) -> list[str]:
-    """Names of the image files directly in ``folder`` (hidden files ignored), sorted."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise SceneError(f"{folder}: no such folder of images")
-    return sorted(p.name for p in folder.iterdir()
-                  if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS)
+__all__ = ["MATCHERS", "Matcher", "SEQUENTIAL_MIN_IMAGES", "is_numbered_sequence", "choose_matcher",
+           "sequential_pairs"]
 
 
 _NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")

@@ -276,11 +276,13 @@ def make_scene(out, seed: int = 0, width: int = 640, height: int = 480, num_mapp
     Writes images/ (lossless PNG), sparse/0 (COLMAP text: PINHOLE camera, every pose,
     points3D from the mapping frames only), test.txt (the queries), depths/ (16-bit
     millimetres of camera Z) and scene.json. ``options`` set other
-    :class:`SyntheticConfig` fields. Returns ``out``.
+    :class:`SyntheticConfig` fields. ``out`` must not exist, or be an empty folder,
+    unless ``overwrite``. Returns ``out``.
     """
+    from ..data.writer import check_output_folder
+
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise SceneError(f"{out}: already exists (pass overwrite=True or choose another folder)")
+    check_output_folder(out, overwrite, "pass overwrite=True (--overwrite) or choose another folder")
     gen = generate(seed, width=width, height=height, num_mapping=num_mapping, num_query=num_query, **options)
     return write_generated(gen, out, overwrite=overwrite)
 

@@ -1,4 +1,4 @@
-"""Atomic file writes: write to a temporary name in the same folder, then rename.
+"""Atomic file writes (write to a temporary name in the same folder, then rename) and file stamps.
 
 A reader never sees a half-written file, and an interrupted write leaves the old file
 (or nothing) in place.
@@ -58,3 +58,10 @@ def check_writable(path: PathLike, what: str = "output") -> Path:
     except OSError as e:
         raise GsplatlocError(f"{path}: cannot write the {what} there ({e.strerror or e})") from None
     return path
+
+
+def file_stamp(path: PathLike) -> list:
+    """[name, size, mtime_ns] of a file: what caches compare to tell whether it changed."""
+    path = Path(path)
+    st = path.stat()
+    return [path.name, int(st.st_size), int(st.st_mtime_ns)]

@@ -11,6 +11,9 @@ import numpy as np
 DEFAULT_MAX_SPLATS = 300_000
 #: Gaussians less opaque than this are never sent (invisible, only cost)
 MIN_OPACITY = 0.005
+#: default size limit: Gaussians whose largest axis is above this percentile are hidden
+#: (the few large background splats that otherwise cover the view)
+DEFAULT_MAX_SPLAT_SIZE = 97.0
 # viser stores covariances as float16: keep them inside its range
 _MIN_SCALE, _MAX_SCALE = 3e-4, 200.0
 
@@ -19,7 +22,8 @@ _MIN_SCALE, _MAX_SCALE = 3e-4, 200.0
 class SplatArrays:
     """What the viewer sends: ``index`` [M] into the map, ``centers`` [M,3],
     ``covariances`` [M,3,3], ``rgbs`` [M,3] and ``feature_rgbs`` [M,3] in [0,1],
-    ``opacities`` [M,1]; ``num_total`` Gaussians in the map."""
+    ``opacities`` [M,1], ``max_scales`` [M] (largest axis, scene units);
+    ``num_total`` Gaussians in the map."""
 
     index: np.ndarray
     centers: np.ndarray
@@ -27,6 +31,7 @@ class SplatArrays:
     rgbs: np.ndarray
     feature_rgbs: np.ndarray
     opacities: np.ndarray
+    max_scales: np.ndarray
     num_total: int
 
     def __len__(self) -> int:
@@ -45,6 +50,25 @@ def select_splats(opacities: np.ndarray, log_scales: np.ndarray, max_splats: int
         keep = np.argpartition(-score, max_splats - 1)[:max_splats]
         idx = np.sort(idx[keep])
     return idx
+
+
+def size_mask(max_scales: np.ndarray, percentile: float) -> np.ndarray:
+    """Bool [M]: the Gaussians whose largest axis ``max_scales`` [M] is at most the
+    ``percentile`` (0..100) of them; all at 100."""
+    s = np.asarray(max_scales)
+    if percentile >= 100.0 or len(s) == 0:
+        return np.ones(len(s), dtype=bool)
+    return s <= np.percentile(s, max(float(percentile), 0.0))
+
+
+def cut_mask(heights: np.ndarray, cut: float) -> np.ndarray:
+    """Bool [M]: the Gaussians whose ``heights`` [M] (along the up direction) are at most
+    fraction ``cut`` of the way from their 0.5th to their 99.5th percentile; all at 1."""
+    h = np.asarray(heights)
+    if cut >= 1.0 or len(h) == 0:
+        return np.ones(len(h), dtype=bool)
+    lo, hi = float(np.percentile(h, 0.5)), float(np.percentile(h, 99.5))
+    return h <= lo + cut * (hi - lo)
 
 
 def covariances(quats: np.ndarray, log_scales: np.ndarray) -> np.ndarray:
@@ -100,5 +124,6 @@ def splat_arrays(gmap, max_splats: Optional[int] = DEFAULT_MAX_SPLATS,
         rgbs=gmap.rgb.detach().float().cpu().numpy()[idx].astype(np.float32),
         feature_rgbs=feature_pca_rgb(gmap.features.detach().float().cpu().numpy()[idx]),
         opacities=op[idx, None].astype(np.float32),
+        max_scales=np.exp(ls[idx].max(axis=1)).astype(np.float32),
         num_total=len(gmap),
     )

@@ -225,26 +225,29 @@ def test_ctrl_c_in_localize_exits_130_without_a_poses_file(room_map, room_scene,
 
 
 def test_build_map_training_flags_reach_the_config():
-    """--exposure / --no-exposure, --opacity-reg, --opaque-weight, --opaque-threshold, --flat-weight and --max-gaussians set the
-    TrainConfig fields; without them the defaults stand."""
+    """--exposure / --no-exposure, --opaque-weight, --max-gaussians, --max-side and --render-side set
+    the TrainConfig fields; without them the defaults stand."""
     from gsplatloc.cli import build_parser
     from gsplatloc.cli.commands import _train_config
     from gsplatloc.mapping import TrainConfig
 
     parse = lambda *a: build_parser().parse_args(["build-map", "SCENE", "--out", "MAP", "--device", "cpu", *a])  # noqa: E731
     default = _train_config(parse())
-    assert default.exposure == TrainConfig().exposure and default.opacity_reg == TrainConfig().opacity_reg
+    assert default.exposure == TrainConfig().exposure
     assert _train_config(parse("--no-exposure")).exposure is False
     assert _train_config(parse("--exposure")).exposure is True
-    assert _train_config(parse("--opacity-reg", "0.02")).opacity_reg == 0.02
     assert default.opaque_weight == TrainConfig().opaque_weight
     assert _train_config(parse("--opaque-weight", "0")).opaque_weight == 0.0
     assert _train_config(parse("--opaque-weight", "0.3")).opaque_weight == 0.3
-    assert default.opaque_threshold == TrainConfig().opaque_threshold
-    assert _train_config(parse("--opaque-threshold", "0.95")).opaque_threshold == 0.95
     assert default.max_gaussians == TrainConfig().max_gaussians
     assert _train_config(parse("--max-gaussians", "120000")).max_gaussians == 120_000
-    assert default.flat_weight == TrainConfig().flat_weight
-    assert _train_config(parse("--flat-weight", "0.1")).flat_weight == 0.1
+    assert (default.render_side, default.feature_side) == (TrainConfig().render_side, TrainConfig().feature_side)
+    small = _train_config(parse("--max-side", "320"))
+    assert (small.render_side, small.feature_side) == (320, 320)  # renders at most the feature side
+    mixed = _train_config(parse("--max-side", "640", "--render-side", "320"))
+    assert (mixed.render_side, mixed.feature_side) == (320, 640)
+    for removed in ("--opacity-reg", "--opaque-threshold", "--flat-weight"):
+        with pytest.raises(SystemExit):
+            parse(removed, "0.1")
     with pytest.raises(SystemExit):
         parse("--max-gaussians", "0")

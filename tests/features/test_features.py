@@ -64,3 +64,29 @@ def test_blank_image_has_no_keypoints(extractor):
 def test_too_small_image(extractor):
     with pytest.raises(GsplatlocError, match="too small"):
         extractor.dense(torch.rand(1, 3, 16, 64))
+
+
+@pytest.mark.parametrize("call", ["image_to_tensor", "extract"])
+def test_read_only_image_draws_no_warning(extractor, call, monkeypatch):
+    """A read-only array (``np.asarray(Image.open(path))``) is copied before
+    torch.from_numpy, which warns about non-writable arrays (once per process, so the
+    test also checks what from_numpy receives)."""
+    import warnings
+
+    from_numpy = torch.from_numpy
+
+    def writable_only(a):
+        assert a.flags.writeable, "torch.from_numpy got a read-only array"
+        return from_numpy(a)
+
+    img = np.ascontiguousarray(data.astronaut()[:96, :128])
+    img.setflags(write=False)
+    monkeypatch.setattr(torch, "from_numpy", writable_only)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        if call == "image_to_tensor":
+            t = image_to_tensor(img)
+            assert torch.equal(t, image_to_tensor(img.copy()))
+        else:
+            extractor.extract(img, top_k=50)
+    assert not img.flags.writeable

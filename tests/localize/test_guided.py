@@ -188,39 +188,46 @@ def test_fine_without_landmarks_matches_rendered_features(room_map):
         loc.fine(None, np.eye(3), np.zeros(3), K, 100, 80, None, {})
 
 
-def test_fine_skips_the_warp_its_gate_would_undo(room_scene, room_map):
+def test_fine_skips_the_warp_its_gate_would_undo(room_scene, room_map, monkeypatch):
     """``fine_warp="auto"`` scores the render at Fine's matched pose first: below
-    fine_warp_min_psnr - fine_warp_skip_margin the warp is skipped and the matched pose
+    FINE_WARP_MIN_PSNR - FINE_WARP_SKIP_MARGIN the warp is skipped and the matched pose
     kept -- the pose the gate gives after a warp it undoes; above, the warp runs. (The
     sharpness gate, which warps the room's sharp queries before any PSNR test, and the mean
     with Base's pose are off here: test_localize.py tests them.)"""
+    import math
+
+    from gsplatloc.localize import refine
+
     gm = room_map[0]
     f = room_scene.queries[1]
     img, Kq = f.load_image(), f.camera.K
+    loc = Localizer(gm, "cpu", LocalizerConfig(fine_mean_with_base=False))
+    monkeypatch.setattr(refine, "FINE_WARP_MAX_SHARPNESS", 0.0)  # no query passes the sharpness gate
 
-    def fine(**cfg):
-        cfg = LocalizerConfig(fine_warp_max_sharpness=None, fine_mean_with_base=False, **cfg)
-        return Localizer(gm, "cpu", cfg).localize(img, Kq, variant="fine")
+    def fine(**constants):
+        for name, value in {"FINE_WARP_SKIP_MARGIN": 1.5, **constants}.items():
+            monkeypatch.setattr(refine, name, value)
+        return loc.localize(img, Kq, variant="fine")
 
-    skipped = fine(fine_warp_min_psnr=100.0)  # no render explains a query at 100 dB
+    skipped = fine(FINE_WARP_MIN_PSNR=100.0)  # no render explains a query at 100 dB
     d = skipped.diagnostics
     assert d["fine_warp_skipped"] and not d["fine_warp_kept"] and "warp_psnr" not in d
     assert "warp_iterations" not in d  # the warp did not run
     assert d["warp_psnr_before"] < 100.0 - 1.5
     np.testing.assert_allclose(skipped.R, d["fine_pose"][0])
     np.testing.assert_allclose(skipped.t, d["fine_pose"][1])
-    undone = fine(fine_warp_min_psnr=100.0, fine_warp_skip_margin=None)  # warp, then gate
+    undone = fine(FINE_WARP_MIN_PSNR=100.0, FINE_WARP_SKIP_MARGIN=math.inf)  # warp, then gate
     assert "warp_iterations" in undone.diagnostics and not undone.diagnostics["fine_warp_kept"]
     np.testing.assert_allclose(undone.R, skipped.R)
     np.testing.assert_allclose(undone.t, skipped.t)
-    kept = fine(fine_warp_min_psnr=0.0)  # every aligned render passes: warped and kept
+    kept = fine(FINE_WARP_MIN_PSNR=0.0)  # every aligned render passes: warped and kept
     assert kept.diagnostics["fine_warp_kept"] and not kept.diagnostics.get("fine_warp_skipped")
     assert kept.diagnostics["warp_psnr"] >= kept.diagnostics["warp_psnr_before"] - 1.0
     assert not np.allclose(kept.t, skipped.t)
 
 
 def test_shift_bound_of_the_occlusion_depth():
-    from gsplatloc.localize.localizer import _shift_px
+    from gsplatloc.localize.fine import _shift_px
 
     depth = np.full((20, 25), 2.0)
     depth[:2] = 0.0  # empty pixels do not count
@@ -236,8 +243,8 @@ def test_shift_bound_of_the_occlusion_depth():
     assert _shift_px((R, np.zeros(3)), (R, np.zeros(3)), K, np.zeros((4, 4))) == float("inf")
 
 
-def test_fine_reuses_the_occlusion_depth_as_configured(room_map, room_scene):
-    """fine_depth_reuse_px = 0 re-renders at every step; a bound no step reaches reuses the
+def test_fine_reuses_the_occlusion_depth_as_configured(room_map, room_scene, monkeypatch):
+    """FINE_DEPTH_REUSE_PX = 0 re-renders at every step; a bound no step reaches reuses the
     first render at every later step (and on the room, where a 2 cm move hides or shows
     few landmarks, ends within a few millimetres of re-rendering: 1.4 mm on seed 0); the
     default is in between."""
@@ -245,15 +252,19 @@ def test_fine_reuses_the_occlusion_depth_as_configured(room_map, room_scene):
     f = room_scene.queries[0]
     img = f.load_image()
     prior = _perturbed(f, np.random.default_rng(3), cm=2.0, deg=0.5)
+    from gsplatloc.localize import fine
+
+    loc = Localizer(gm, "cpu", LocalizerConfig(fine_warp="off"))
+    default_px = fine.FINE_DEPTH_REUSE_PX
     runs = {}
-    for px in (0.0, 1e9, LocalizerConfig().fine_depth_reuse_px):
-        cfg = LocalizerConfig(fine_warp="off", fine_depth_reuse_px=px)
-        r = Localizer(gm, "cpu", cfg).localize(img, f.camera.K, variant="fine", prior=prior)
+    for px in (0.0, 1e9, default_px):
+        monkeypatch.setattr(fine, "FINE_DEPTH_REUSE_PX", px)
+        r = loc.localize(img, f.camera.K, variant="fine", prior=prior)
         assert r.localized
         runs[px] = (r.diagnostics["fine_depth_reused"], r.diagnostics["fine_iterations"],
                     pose_errors(r.R, r.t, f.R, f.t))
     assert runs[0.0][0] == 0
     assert runs[1e9][1] >= 2 and runs[1e9][0] == runs[1e9][1] - 1
-    default = runs[LocalizerConfig().fine_depth_reuse_px]
+    default = runs[default_px]
     assert 0 <= default[0] <= default[1] - 1
     assert abs(runs[1e9][2][0] - runs[0.0][2][0]) < 5e-3, runs

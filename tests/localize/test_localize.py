@@ -191,13 +191,13 @@ def test_sharpness_ratio_sees_noise_and_blur_not_exposure(room_localizer, room_s
 
     import torch.nn.functional as F
 
-    from gsplatloc.localize.localizer import _Timer
+    from gsplatloc.localize.result import StageTimer
 
     loc = room_localizer
     f = room_scene.queries[0]
     img = torch.as_tensor(f.load_image(), dtype=torch.float32) / 255
     h, w = img.shape[:2]
-    timer = _Timer(torch.device("cpu"))
+    timer = StageTimer(torch.device("cpu"))
 
     def ratio(q, R=f.R, t=f.t):
         ref = loc.warp_reference(q, R, t, f.camera.K, w, h, timer)
@@ -214,19 +214,16 @@ def test_sharpness_ratio_sees_noise_and_blur_not_exposure(room_localizer, room_s
     assert abs(ratio(img, R1, f.t) / r0 - 1) < 0.15, (ratio(img, R1, f.t), r0)
 
 
-def test_fine_warp_sharpness_gate(room_localizer, room_scene):
-    """fine_warp_max_sharpness: with a limit every query's ratio meets, Fine keeps its warp
-    (as Base does); with 0 the PSNR gate alone decides, as without the option."""
-    import dataclasses
-
-    from gsplatloc.localize import Localizer
+def test_fine_warp_sharpness_gate(room_localizer, room_scene, monkeypatch):
+    """FINE_WARP_MAX_SHARPNESS: with a limit every query's ratio meets, Fine keeps its warp
+    (as Base does); with 0 the PSNR gate alone decides."""
+    from gsplatloc.localize import refine
 
     f = room_scene.queries[1]
     img = f.load_image()
     for limit, always in ((1e6, True), (0.0, False)):
-        cfg = dataclasses.replace(room_localizer.config, fine_warp_max_sharpness=limit)
-        loc = Localizer(room_localizer.map, device="cpu", config=cfg)
-        d = loc.localize(img, f.camera.K, variant="fine").diagnostics
+        monkeypatch.setattr(refine, "FINE_WARP_MAX_SHARPNESS", limit)
+        d = room_localizer.localize(img, f.camera.K, variant="fine").diagnostics
         assert np.isfinite(d["warp_sharpness_ratio"]) and d["warp_sharpness_ratio"] > 0
         if always:
             assert "fine_warp_kept" not in d and "warp_loss" in d, d.keys()
@@ -238,7 +235,7 @@ def test_mean_pose_is_the_midpoint():
     """_mean_pose: the centres' midpoint, and for two rotations about one axis the rotation
     halfway between them."""
     from gsplatloc.geometry import camera_center, rotation_angle_deg
-    from gsplatloc.localize.localizer import _mean_pose
+    from gsplatloc.localize.refine import _mean_pose
 
     axis = np.array([0.2, -0.5, 0.84])
     axis /= np.linalg.norm(axis)
@@ -256,7 +253,7 @@ def test_fine_is_the_mean_of_its_pose_and_bases(room_localizer, room_scene):
     import dataclasses
 
     from gsplatloc.localize import Localizer
-    from gsplatloc.localize.localizer import _mean_pose
+    from gsplatloc.localize.refine import _mean_pose
 
     f = room_scene.queries[2]
     img = f.load_image()
@@ -280,7 +277,7 @@ def test_mean_pose_of_three():
     0.1, 0.3, 0.8 rad give the rotation about it by the chordal mean's angle (mean of
     cos / sin), which for these is within 1e-3 rad of the arithmetic mean 0.4."""
     from gsplatloc.geometry import camera_center
-    from gsplatloc.localize.localizer import _mean_pose
+    from gsplatloc.localize.refine import _mean_pose
 
     axis = np.array([0.6, 0.0, 0.8])
     angles = (0.1, 0.3, 0.8)
@@ -293,28 +290,33 @@ def test_mean_pose_of_three():
     assert abs(chordal - 0.4) < 1e-2
 
 
-def test_fine_mean_takes_coarse_where_the_photometry_is_not_trusted(room_localizer, room_scene):
-    """fine_mean_with_coarse: where Fine's own warp is gated off (here by a PSNR limit no
-    render reaches) and Coarse agrees (an agreement limit it meets), Fine's pose is the mean
-    of Fine's own pose, Base's and Coarse's; off (None), or with a limit it misses, of the
-    first two; where the warp is kept (a PSNR limit every render reaches), of two."""
+def test_fine_mean_takes_coarse_where_the_photometry_is_not_trusted(room_localizer, room_scene, monkeypatch):
+    """COARSE_JOIN_DISTANCE_RATIO: where Fine's own warp is gated off (here by a PSNR limit
+    no render reaches) and Coarse agrees (an agreement limit it meets), Fine's pose is the
+    mean of Fine's own pose, Base's and Coarse's; with a limit it misses (never, or 0), of
+    the first two; where the warp is kept (a PSNR limit every render reaches), of two."""
     import dataclasses
+    import math
 
-    from gsplatloc.localize import Localizer
-    from gsplatloc.localize.localizer import _mean_pose
+    from gsplatloc.localize import Localizer, refine
+    from gsplatloc.localize.refine import _mean_pose
 
     f = room_scene.queries[2]
     img = f.load_image()
     variants = ("coarse", "base", "fine")
-    gated = {"fine_warp_max_sharpness": 0.0, "fine_warp_min_psnr": 99.0, "fine_warp_skip_margin": None,
-             "fine_mean_with_coarse": 1e9}
+    gated = {"FINE_WARP_MAX_SHARPNESS": 0.0, "FINE_WARP_MIN_PSNR": 99.0, "FINE_WARP_SKIP_MARGIN": math.inf,
+             "COARSE_JOIN_DISTANCE_RATIO": 1e9}
+    own = Localizer(room_localizer.map, device="cpu",
+                    config=dataclasses.replace(room_localizer.config, fine_mean_with_base=False))
     run = {}
-    for key, changes in (("three", gated), ("two", {**gated, "fine_mean_with_coarse": None}),
-                         ("disagree", {**gated, "fine_mean_with_coarse": 0.0}),
-                         ("own", {**gated, "fine_mean_with_base": False}),
-                         ("kept", {**gated, "fine_warp_min_psnr": 0.0})):
-        cfg = dataclasses.replace(room_localizer.config, **changes)
-        run[key] = Localizer(room_localizer.map, device="cpu", config=cfg).localize_variants(img, f.camera.K, variants)
+    for key, changes, loc in (("three", gated, room_localizer),
+                              ("two", {**gated, "COARSE_JOIN_DISTANCE_RATIO": -math.inf}, room_localizer),
+                              ("disagree", {**gated, "COARSE_JOIN_DISTANCE_RATIO": 0.0}, room_localizer),
+                              ("own", gated, own),
+                              ("kept", {**gated, "FINE_WARP_MIN_PSNR": 0.0}, room_localizer)):
+        for name, value in changes.items():
+            monkeypatch.setattr(refine, name, value)
+        run[key] = loc.localize_variants(img, f.camera.K, variants)
     assert run["three"]["fine"].diagnostics["fine_warp_kept"] is False
     assert run["three"]["fine"].diagnostics["fine_mean_of"] == 3
     assert run["two"]["fine"].diagnostics["fine_mean_of"] == 2
@@ -332,26 +334,22 @@ def test_fine_mean_takes_coarse_where_the_photometry_is_not_trusted(room_localiz
     assert not np.allclose(run["three"]["fine"].t, run["two"]["fine"].t, atol=1e-6)
 
 
-def test_coarse_threshold_widens_with_the_keypoint_noise(room_localizer, room_scene):
-    """landmark_noise_threshold: Coarse re-solves at that many times its inliers' noise
+def test_coarse_threshold_widens_with_the_keypoint_noise(room_localizer, room_scene, monkeypatch):
+    """LANDMARK_NOISE_THRESHOLD: Coarse re-solves at that many times its inliers' noise
     sigma where that exceeds the tight landmark threshold (capped at pnp.max_reproj_error);
-    off (None), or with a factor the noise never reaches, the tight threshold stays."""
-    import dataclasses
-
-    from gsplatloc.localize import Localizer
+    with a factor the noise never reaches, the tight threshold stays."""
+    from gsplatloc.localize import coarse
 
     f = room_scene.queries[0]
     img = f.load_image()
     d = {}
-    for key, k in (("wide", 100.0), ("tight", 0.01), ("off", None)):
-        cfg = dataclasses.replace(room_localizer.config, landmark_noise_threshold=k)
-        r = Localizer(room_localizer.map, device="cpu", config=cfg).localize(img, f.camera.K, variant="coarse")
+    for key, k in (("wide", 100.0), ("tight", 0.01)):
+        monkeypatch.setattr(coarse, "LANDMARK_NOISE_THRESHOLD", k)
+        r = room_localizer.localize(img, f.camera.K, variant="coarse")
         assert r.localized
         d[key] = r
     sigma = d["wide"].diagnostics["coarse_noise_px"]
-    assert 0 < sigma < room_localizer.config.landmark_reproj_error
+    assert 0 < sigma < coarse.LANDMARK_REPROJ_ERROR
     assert d["wide"].diagnostics["coarse_reproj_error"] == room_localizer.config.pnp.max_reproj_error
     assert d["wide"].num_inliers > d["tight"].num_inliers
     assert "coarse_reproj_error" not in d["tight"].diagnostics
-    assert "coarse_noise_px" not in d["off"].diagnostics
-    np.testing.assert_allclose(d["tight"].t, d["off"].t, atol=1e-12)

@@ -87,15 +87,16 @@ def test_threads_do_not_change_the_result():
 
 
 @needs_cpp
-def test_match_descriptors_ratio_and_mutual_are_backend_independent():
+def test_match_descriptors_ratio_is_backend_independent():
     desc, targets = _unit(200, 64, 8), _unit(900, 64, 9)
     targets[:100] = F.normalize(desc[:100] + 0.3 * _unit(100, 64, 10), dim=1)  # 100 true pairs
-    for kw in ({}, {"ratio": 0.95}, {"mutual": True}, {"ratio": 0.9, "mutual": True, "min_sim": 0.5}):
+    for kw in ({}, {"ratio": 0.95}, {"ratio": 0.9}):
         a = match_descriptors(desc, targets, backend="torch", **kw)
         b = match_descriptors(desc, targets, backend="cpp", **kw)
         assert torch.equal(a.query_idx, b.query_idx) and torch.equal(a.target_idx, b.target_idx), kw
-    m = match_descriptors(desc, targets, ratio=0.9, mutual=True, min_sim=0.8, backend="cpp")
-    assert torch.equal(m.query_idx, torch.arange(100)) and torch.equal(m.target_idx, torch.arange(100))
+    m = match_descriptors(desc, targets, ratio=0.9, backend="cpp")
+    true = m.query_idx < 100  # the ratio test keeps every true pair, each with its own target
+    assert torch.equal(m.query_idx[true], torch.arange(100)) and torch.equal(m.target_idx[true], torch.arange(100))
 
 
 @needs_cpp

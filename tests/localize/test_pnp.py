@@ -53,8 +53,8 @@ def test_reprojection_sigma_recovers_the_keypoint_noise():
     for sigma in (0.5, 2.0):
         x = clean + rng.normal(0, sigma, clean.shape)
         x[:200] = rng.random((200, 2)) * [640, 480]
-        res = solve_pnp(x, X, K, 640, 480, PnPConfig(max_reproj_error=5 * sigma, scale_with_image=False))
+        res = solve_pnp(x, X, K, 640, 480, PnPConfig(max_reproj_error=5 * sigma))
         assert res.success
         assert abs(reprojection_sigma(res, x, X, K) / sigma - 1) < 0.08, reprojection_sigma(res, x, X, K)
-        cut = solve_pnp(x, X, K, 640, 480, PnPConfig(max_reproj_error=2 * sigma, scale_with_image=False))
+        cut = solve_pnp(x, X, K, 640, 480, PnPConfig(max_reproj_error=2 * sigma))
         assert reprojection_sigma(cut, x, X, K) < 0.95 * sigma  # measured 0.89-0.90 sigma

@@ -1,6 +1,5 @@
-"""The photometric warp (localize/warp.py): both solvers converge to the true pose on exact
-renders, Fine's reprojection term pulls and is exposed by photometry, and every analytic
-Jacobian equals autograd's in float64."""
+"""The photometric warp (localize/warp*.py): both solvers converge to the true pose on exact
+renders, and every analytic Jacobian equals autograd's in float64."""
 import numpy as np
 import pytest
 import torch
@@ -9,7 +8,8 @@ from torch.autograd.functional import jacobian
 
 from gsplatloc.data.scene import Camera
 from gsplatloc.geometry import camera_center, rotation_from_axis_angle, so3_exp_torch
-from gsplatloc.localize import warp as W
+from gsplatloc.localize import warp_gn as GN
+from gsplatloc.localize import warp_image as WI
 from gsplatloc.localize.warp import WarpConfig, refine
 from helpers import pose_errors
 
@@ -60,40 +60,6 @@ def test_warp_refinement_on_exact_renders(solver, exact_room):
     assert res.loss < 0.5 * res.initial_loss, (res.loss, res.initial_loss)
 
 
-def test_warp_reprojection_term(exact_room):
-    """Fine's 2D-3D matches as an extra term: exact matches keep the warp at the truth with
-    the photometric loss unchanged; matches consistent with a pose 5 cm off pull the warp
-    there and raise the photometric loss far past the localizer's tolerance (its gate)."""
-    from gsplatloc.synthetic import render_view
-
-    room, cam, R, t, q, qdepth = exact_room
-    R0 = rotation_from_axis_angle(np.radians([1.0, -0.5, 0.5])) @ R
-    t0 = -R0 @ (camera_center(R, t) + np.array([0.02, -0.01, 0.01]))
-    ref, depth = render_view(room, R0, t0, cam)
-    rng = np.random.default_rng(0)
-    v, u = np.nonzero(qdepth > 0)
-    pick = rng.choice(len(u), 300, replace=False)
-    uv = np.stack([u[pick], v[pick]], -1) + 0.5
-    z = qdepth[v[pick], u[pick]]
-    Xc = np.stack([(uv[:, 0] - cam.cx) / cam.fx * z, (uv[:, 1] - cam.cy) / cam.fy * z, z], -1)
-    Xw = (Xc - t) @ R  # world points seen at uv by the true camera
-    args = (T(q) / 255, T(ref) / 255, T(depth), torch.ones(240, 320), T(cam.K), T(R0), T(t0), WarpConfig())
-    plain = refine(*args)
-    good = refine(*args, geo=(Xw, uv))
-    e = pose_errors(good.R, good.t, R, t)
-    assert e[0] < 0.002 and e[1] < 0.05, e
-    assert good.photometric <= 1.1 * plain.photometric + 1e-6
-    # the same points seen by a camera 5 cm to the side
-    C_bad = camera_center(R, t) + np.array([0.05, 0.0, 0.0])
-    t_bad = -R @ C_bad
-    Xb = Xw @ R.T + t_bad
-    uv_bad = np.stack([cam.fx * Xb[:, 0] / Xb[:, 2] + cam.cx, cam.fy * Xb[:, 1] / Xb[:, 2] + cam.cy], -1)
-    bad = refine(*args, geo=(Xw, uv_bad))
-    e_bad = pose_errors(bad.R, bad.t, R, t)
-    assert e_bad[0] > 0.01, e_bad  # pulled toward the wrong pose ...
-    assert bad.photometric > 1.25 * plain.photometric, (bad.photometric, plain.photometric)  # ... exposed
-
-
 # ---------------------------------------------------------------------- analytic Jacobians vs autograd
 
 F64 = torch.float64
@@ -127,7 +93,7 @@ def test_projection_jacobian_matches_autograd():
         return torch.stack([fx * Xq[:, 0] / Xq[:, 2] + K64[0, 2], fy * Xq[:, 1] / Xq[:, 2] + K64[1, 2]], -1)
 
     ref = jacobian(uv, torch.zeros(6, dtype=F64))  # [M,2,6]
-    got = W._projection_jacobian(X, 1.0 / X[:, 2], fx, fy)
+    got = GN._projection_jacobian(X, 1.0 / X[:, 2], fx, fy)
     assert got.shape == ref.shape == (30, 2, 6)
     torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-10)
 
@@ -142,34 +108,20 @@ def test_photometric_jacobian_matches_autograd(ab):
     q = torch.stack([0.01 * xx + 0.02 * yy + 0.1, -0.015 * xx + 0.005 * yy + 0.9, 0.003 * xx - 0.01 * yy + 0.5])[None]
     X = _camera_points(40, K64, Wd, H, margin=6.0)
     ref_colours = torch.rand(40, 3, generator=torch.Generator().manual_seed(1), dtype=F64)
-    level = W._Level(K64, Wd, H, torch.cat([q, W._gradients(q)], 1), X, ref_colours)
+    level = WI._Level(K64, Wd, H, torch.cat([q, WI._gradients(q)], 1), X, ref_colours)
     Rrel, trel = POSE
     ab = torch.tensor(ab, dtype=F64)
-    r, J, ok = W._residuals(level, Rrel, trel, ab)
+    r, J, ok = GN._residuals(level, Rrel, trel, ab)
     assert bool(ok.all()) and J.shape == (40, 3, 8)
 
     def residuals(d):
         R, t = _left_increment(d, Rrel, trel)
-        return W._residuals(level, R, t, ab + d[6:8], jacobian=False)[0]
+        return GN._residuals(level, R, t, ab + d[6:8], jacobian=False)[0]
 
     torch.testing.assert_close(residuals(torch.zeros(8, dtype=F64)), r)
     ref = jacobian(residuals, torch.zeros(8, dtype=F64))
     torch.testing.assert_close(J[..., :6], ref[..., :6], rtol=1e-9, atol=1e-11)  # pose
     torch.testing.assert_close(J[..., 6:], ref[..., 6:], rtol=1e-9, atol=1e-11)  # log gain, bias
-
-
-def test_reprojection_jacobian_matches_autograd():
-    X = _camera_points(25, K64, 64, 48, margin=2.0, seed=2)
-    uv_obs = torch.rand(25, 2, generator=torch.Generator().manual_seed(3), dtype=F64) * 40
-    geo = W._Geo(X, uv_obs, sigma=1.7)
-    Rrel, trel = POSE
-    r, J = W._geo_residuals(geo, K64, Rrel, trel)
-
-    def residuals(d):
-        return W._geo_residuals(geo, K64, *_left_increment(d, Rrel, trel), jacobian=False)[0]
-
-    torch.testing.assert_close(residuals(torch.zeros(6, dtype=F64)), r)
-    torch.testing.assert_close(J, jacobian(residuals, torch.zeros(6, dtype=F64)), rtol=1e-10, atol=1e-10)
 
 
 # ---------------------------------------------------------------------- compiled kernel vs PyTorch
@@ -197,12 +149,12 @@ def test_compiled_level_terms_match_torch(n_par, ab):
     X = _camera_points(500, K64, Wd, H, margin=-6.0, seed=5)  # some project outside
     X[:7, 2] *= -1.0  # behind the camera
     ref_colours = torch.rand(500, 3, generator=g, dtype=F64)
-    level = W._Level(K64, Wd, H, torch.cat([q, W._gradients(q)], 1), X, ref_colours)
+    level = WI._Level(K64, Wd, H, torch.cat([q, WI._gradients(q)], 1), X, ref_colours)
     pose = (*POSE, torch.tensor(ab, dtype=F64))
     k = 0.1
     for jac in (True, False):
-        ref = W._terms_torch(level, pose, k, n_par, jac)
-        got = W._terms_cpp(level, pose, k, n_par, jac)
+        ref = GN._terms_torch(level, pose, k, n_par, jac)
+        got = GN._terms_cpp(level, pose, k, n_par, jac)
         assert 0 < got.n_ok == ref.n_ok < 493  # some points dropped
         assert got.huber_sum == pytest.approx(ref.huber_sum, rel=1e-12)
         if jac:
@@ -211,7 +163,7 @@ def test_compiled_level_terms_match_torch(n_par, ab):
             torch.testing.assert_close(got.g, ref.g, rtol=1e-11, atol=1e-12)
         else:
             assert got.H is None and got.g is None
-    r = W._residuals(level, *pose, jacobian=False)[0]
+    r = GN._residuals(level, *pose, jacobian=False)[0]
     assert bool((r.abs() > k).any()) and bool((r.abs() <= k).any())  # both Huber regimes exercised
 
 
@@ -252,19 +204,18 @@ def test_pyramid_levels_are_the_chw_reference():
     depth = 2.0 + 0.001 * torch.rand(H, Wd, generator=g)
     alpha = torch.ones(H, Wd)
     K = torch.tensor([[150.0, 0, 80.5], [0, 150.0, 61.5], [0, 0, 1]])
-    cfg = WarpConfig(max_pixels=2000)
-    levels = W._pyramid(q, rgb, depth, alpha, K, cfg, 3, torch.float64)[::-1]  # fine to coarse
+    levels = WI._pyramid(q, rgb, depth, alpha, K, 3, torch.float64, max_pixels=2000)[::-1]  # fine to coarse
     ref = q.double().permute(2, 0, 1)[None]
     for i, level in enumerate(levels):
         if i > 0:
             ref = F.avg_pool2d(ref, 2)
-        expect = torch.cat([ref, W._gradients(ref)], dim=1)
+        expect = torch.cat([ref, WI._gradients(ref)], dim=1)
         assert level.query.dtype == torch.float64 and level.query.shape == expect.shape
         torch.testing.assert_close(level.query, expect, rtol=0, atol=1e-12)
         assert level.query_hwc.data_ptr() == level.query.data_ptr()  # a view: no copy for the kernel
     # the finest level's pixels: the 2000 strongest |gradient| sums among the valid ones
     r = rgb.permute(2, 0, 1)[None]
-    score = W._gradients(r)[0].abs().sum(0)
+    score = WI._gradients(r)[0].abs().sum(0)
     valid = torch.zeros(H, Wd, dtype=torch.bool)
     valid[1:-1, 1:-1] = True
     idx = valid.reshape(-1).nonzero()[:, 0]

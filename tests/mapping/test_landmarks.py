@@ -14,13 +14,14 @@ from gsplatloc.evaluation.metrics import pose_error
 from gsplatloc.features import get_extractor
 from gsplatloc.localize import Localizer, LocalizerConfig
 from gsplatloc.mapping import GaussianMap
-from gsplatloc.mapping.landmarks import LANDMARKS_FILE, LandmarkConfig, Landmarks, build_landmarks
+from gsplatloc.mapping import landmarks as landmarks_module
+from gsplatloc.mapping.landmarks import LANDMARKS_FILE, MIN_SUPPORT, Landmarks, build_landmarks
 
 
 @pytest.fixture(scope="module")
 def landmarks(room_map, room_scene):
     gm = room_map[0]
-    return build_landmarks(gm, room_scene.mapping, get_extractor("cpu"), max_side=256, progress=False)
+    return build_landmarks(gm, room_scene.mapping, get_extractor("cpu"), feature_side=256, progress=False)
 
 
 def test_landmarks_lie_on_the_true_surfaces(landmarks, room_scene):
@@ -31,7 +32,7 @@ def test_landmarks_lie_on_the_true_surfaces(landmarks, room_scene):
     assert 0 < meta["landmarks"] <= meta["verified"] <= meta["detected"]
     assert len(lm) == meta["landmarks"] and lm.desc.shape == (len(lm), 64)
     assert torch.allclose(lm.desc.norm(dim=1), torch.ones(len(lm)), atol=1e-4)
-    assert int(lm.support.min()) >= LandmarkConfig().min_support
+    assert int(lm.support.min()) >= MIN_SUPPORT
     errs = []
     xyz = lm.xyz.double().numpy()
     for f in room_scene.mapping[::4]:
@@ -51,14 +52,15 @@ def test_landmarks_lie_on_the_true_surfaces(landmarks, room_scene):
     assert np.median(errs) < 0.015 and np.percentile(errs, 90) < 0.06, (np.median(errs), np.percentile(errs, 90))
 
 
-def test_merging_removes_duplicates(room_map, room_scene):
+def test_merging_removes_duplicates(room_map, room_scene, monkeypatch):
     """The same point detected in several views becomes one landmark: more landmarks
     without merging, and none of the merged set has a twin in its voxel."""
     gm = room_map[0]
     ext = get_extractor("cpu")
     frames = room_scene.mapping[:8]
-    merged = build_landmarks(gm, frames, ext, 256, LandmarkConfig(), progress=False)
-    unmerged = build_landmarks(gm, frames, ext, 256, LandmarkConfig(merge_px=1e-6), progress=False)
+    merged = build_landmarks(gm, frames, ext, 256, progress=False)
+    monkeypatch.setattr(landmarks_module, "MERGE_PX", 1e-6)
+    unmerged = build_landmarks(gm, frames, ext, 256, progress=False)
     assert len(unmerged) > len(merged) > 0
 
 

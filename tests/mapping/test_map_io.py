@@ -105,3 +105,46 @@ def test_failed_save_leaves_previous_map_intact(tmp_path, monkeypatch):
     assert (tmp_path / "map.ply").read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map.json", "map.ply"]
     GaussianMap.load(tmp_path)
+
+
+def test_render_side_reads_either_training_key():
+    gm = random_map(n=10)
+    assert gm.render_side is None
+    gm.meta["training"] = {"render_side": 320}
+    assert gm.render_side == 320
+    gm.meta["training"] = {"max_side": 480}  # the name in map.json files written before 1.0
+    assert gm.render_side == 480
+
+
+def test_map_json_with_pre_1_0_training_fields_loads_and_localizes(room_map, room_scene, tmp_path):
+    """Older map.json files name the render / feature sides ``max_side`` / ``feature_max_side``
+    and record settings since removed: such a map loads, gives the localizer its render
+    side and localizes exactly as the same map written with the new names."""
+    import shutil
+
+    from gsplatloc.localize import Localizer
+
+    folders = {}
+    for kind in ("old", "new"):
+        folders[kind] = tmp_path / kind
+        shutil.copytree(room_map[1], folders[kind])
+        meta = json.loads((folders[kind] / "map.json").read_text())
+        tr = meta["training"]
+        assert tr.pop("render_side") == 256 and tr.pop("feature_side") == 256
+        if kind == "old":
+            tr.update(max_side=128, feature_max_side=256, feature_loss="subset", feature_init="sample",
+                      opacity_reg=0.0, opaque_threshold=1.0, flat_weight=0.0)
+        else:
+            tr.update(render_side=128, feature_side=256)
+        (folders[kind] / "map.json").write_text(json.dumps(meta))
+    frame = room_scene.queries[0]
+    poses = {}
+    for kind, folder in folders.items():
+        gm = GaussianMap.load(folder)
+        assert gm.render_side == 128
+        loc = Localizer(gm, device="cpu")
+        assert loc.config.warp_max_side == 128
+        r = loc.localize(frame.load_image(), frame.camera.K, variant="fine")
+        assert r.localized, kind
+        poses[kind] = (r.R, r.t)
+    assert np.array_equal(poses["old"][0], poses["new"][0]) and np.array_equal(poses["old"][1], poses["new"][1])

@@ -9,7 +9,10 @@ import torch
 
 from gsplatloc.errors import MapError
 from gsplatloc.mapping import DensifyConfig, GaussianMap, TrainConfig, build_map
-from gsplatloc.mapping.trainer import Trainer, evaluate_views, initial_map, prepare_views, scene_extent
+from gsplatloc.mapping.build import evaluate_views, initial_map
+from gsplatloc.mapping.config import LEARNING_RATES, MAX_INIT_POINTS
+from gsplatloc.mapping.targets import attach_sparse_depth, prepare_views, scene_extent, sparse_depth_targets
+from gsplatloc.mapping.trainer import Trainer
 
 from helpers import TRAIN
 
@@ -38,13 +41,14 @@ def test_training_raises_query_psnr_and_feature_similarity(room_scene, room_map)
     assert not (out / "checkpoint.pt").exists()
 
 
-def test_features_distil_from_zero(tiny_scene):
+def test_features_distil_from_zero(tiny_scene, monkeypatch):
     """From zero descriptors, training makes rendered features approach the XFeat maps."""
-    cfg = TrainConfig(iterations=80, max_side=128, feature_max_side=128, device="cpu", feature_init="zero",
-                      lr_features=2e-2, evaluate=False).resolved()
+    monkeypatch.setitem(LEARNING_RATES, "features", 2e-2)
+    cfg = TrainConfig(iterations=80, render_side=128, feature_side=128, device="cpu", evaluate=False).resolved()
     views = prepare_views(tiny_scene.mapping, cfg, progress=False)
-    tr = Trainer(initial_map(tiny_scene, cfg, views, np.random.default_rng(0)), views, cfg,
-                 scene_extent(tiny_scene.mapping))
+    gm = initial_map(tiny_scene, cfg, views, np.random.default_rng(0))
+    gm.features.zero_()
+    tr = Trainer(gm, views, cfg, scene_extent(tiny_scene.mapping))
     before = evaluate_views(tr, views)["feature_cosine"]
     while tr.step < cfg.iterations:
         tr.train_step()
@@ -93,10 +97,9 @@ def test_interrupted_training_resumes_to_the_same_map(tiny_scene, tmp_path, monk
     two more rounds run and every tensor, the Gaussian count included, equals the
     uninterrupted run's with the same seed."""
     dens = DensifyConfig(refine_start=2, refine_stop=30, refine_every=6, reset_every=10 ** 6, max_gaussians=8000)
-    cfg = TrainConfig(iterations=26, max_side=128, feature_max_side=128, device="cpu", checkpoint_every=8,
-                      evaluate=False, densify=dens)
+    cfg = TrainConfig(iterations=26, render_side=128, feature_side=128, device="cpu", evaluate=False, densify=dens)
     ref = build_map(tiny_scene, cfg, out=tmp_path / "ref", progress=False)
-    n_init = min(len(tiny_scene.points), cfg.resolved().max_init_points)
+    n_init = min(len(tiny_scene.points), MAX_INIT_POINTS)
 
     real_step = _interrupt_at(monkeypatch, 13)
     with pytest.raises(KeyboardInterrupt):
@@ -122,8 +125,7 @@ def test_interrupted_training_resumes_to_the_same_map(tiny_scene, tmp_path, monk
 
 
 def test_checkpoint_with_other_settings_is_not_resumed(tiny_scene, tmp_path, monkeypatch):
-    cfg = TrainConfig(iterations=10, max_side=128, feature_max_side=128, device="cpu", checkpoint_every=5,
-                      evaluate=False)
+    cfg = TrainConfig(iterations=10, render_side=128, feature_side=128, device="cpu", evaluate=False)
     real_step = _interrupt_at(monkeypatch, 6)
     with pytest.raises(KeyboardInterrupt):
         build_map(tiny_scene, cfg, out=tmp_path / "m", progress=False)
@@ -135,13 +137,6 @@ def test_checkpoint_with_other_settings_is_not_resumed(tiny_scene, tmp_path, mon
     assert steps[0] == 0  # started afresh
 
 
-def test_downsample_feature_loss_runs(tiny_scene):
-    cfg = TrainConfig(iterations=3, max_side=128, feature_max_side=128, device="cpu", feature_loss="downsample",
-                      evaluate=False)
-    gm = build_map(tiny_scene, cfg, progress=False)
-    assert len(gm) > 0 and torch.isfinite(gm.features).all()
-
-
 def test_scene_without_points_is_a_clear_error(tiny_scene):
     empty = dataclasses.replace(tiny_scene, points=np.zeros((0, 3)), colors=np.zeros((0, 3), np.uint8))
     with pytest.raises(MapError, match="no initial points"):
@@ -151,9 +146,7 @@ def test_scene_without_points_is_a_clear_error(tiny_scene):
 def test_sparse_depth_targets_keep_the_nearest_points(tiny_scene):
     """A view's depth targets: the points it sees, minus those hidden behind a nearer
     point of the same cell."""
-    from gsplatloc.mapping.trainer import sparse_depth_targets
-
-    cfg = TrainConfig(max_side=128, feature_max_side=128, device="cpu").resolved()
+    cfg = TrainConfig(render_side=128, feature_side=128, device="cpu").resolved()
     view = prepare_views(tiny_scene.mapping[:1], cfg, progress=False)[0]
     H, W = view.image_u8.shape[:2]
     vm, K = view.viewmat.double().numpy(), view.K.double().numpy()
@@ -170,14 +163,12 @@ def test_sparse_depth_targets_keep_the_nearest_points(tiny_scene):
 def test_sparse_depth_supervision_pulls_rendered_depth_to_the_points(tiny_scene):
     """Training with the points' depths as targets leaves the rendered depth closer to
     them than training without (same seed, same steps)."""
-    from gsplatloc.mapping.trainer import attach_sparse_depth
-
     errs = {}
     for w in (0.0, 1.0):
-        cfg = TrainConfig(iterations=60, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
-                          feature_weight=0.0, sparse_depth_weight=w, checkpoint_every=0, landmarks=False).resolved()
+        cfg = TrainConfig(iterations=60, render_side=128, feature_side=128, device="cpu", evaluate=False,
+                          feature_weight=0.0, sparse_depth_weight=w, landmarks=False).resolved()
         views = prepare_views(tiny_scene.mapping, cfg, progress=False)
-        attach_sparse_depth(views, tiny_scene.points, cfg.sparse_depth_cell)
+        attach_sparse_depth(views, tiny_scene.points)
         gm = initial_map(tiny_scene, cfg, views, np.random.default_rng(0))
         tr = Trainer(gm, views, cfg, scene_extent(tiny_scene.mapping))
         while tr.step < cfg.iterations:
@@ -208,9 +199,8 @@ def test_exposure_model_recovers_per_view_gains(tiny_scene):
     gains = np.array([0.7, 1.15, 0.85, 1.0, 0.75, 1.1])
     result = {}
     for exposure in (False, True):
-        cfg = TrainConfig(iterations=300, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
-                          feature_weight=0.0, sparse_depth_weight=0.0, checkpoint_every=0, landmarks=False,
-                          exposure=exposure).resolved()
+        cfg = TrainConfig(iterations=300, render_side=128, feature_side=128, device="cpu", evaluate=False,
+                          feature_weight=0.0, sparse_depth_weight=0.0, landmarks=False, exposure=exposure).resolved()
         views = _exposed_views(tiny_scene, cfg, gains)
         tr = Trainer(initial_map(tiny_scene, cfg, views, np.random.default_rng(0)), views, cfg,
                      scene_extent(tiny_scene.mapping))
@@ -230,8 +220,8 @@ def test_exposure_model_recovers_per_view_gains(tiny_scene):
 
 def test_interrupted_training_with_exposure_resumes_to_the_same_map(tiny_scene, tmp_path, monkeypatch):
     """The per-view gains and their optimiser state travel in the checkpoint."""
-    cfg = TrainConfig(iterations=12, max_side=128, feature_max_side=128, device="cpu", checkpoint_every=5,
-                      evaluate=False, landmarks=False, exposure=True)
+    cfg = TrainConfig(iterations=12, render_side=128, feature_side=128, device="cpu", evaluate=False,
+                      landmarks=False, exposure=True)
     ref = build_map(tiny_scene, cfg, out=tmp_path / "ref", progress=False)
     real_step = _interrupt_at(monkeypatch, 7)
     with pytest.raises(KeyboardInterrupt):
@@ -247,9 +237,9 @@ def test_interrupted_training_with_exposure_resumes_to_the_same_map(tiny_scene, 
 
 def _train_tiny(scene, **overrides):
     """150 RGB-only steps at 128 px on ``scene`` with TrainConfig ``overrides``; returns the
-    trainer and the prepared held-out views. Without an override the opacity terms are off."""
-    base = dict(iterations=150, max_side=128, feature_max_side=128, device="cpu", evaluate=False,
-                feature_weight=0.0, checkpoint_every=0, landmarks=False, opacity_reg=0.0, opaque_weight=0.0)
+    trainer and the prepared held-out views. Without an override the opacity term is off."""
+    base = dict(iterations=150, render_side=128, feature_side=128, device="cpu", evaluate=False,
+                feature_weight=0.0, landmarks=False, opaque_weight=0.0)
     cfg = TrainConfig(**{**base, **overrides}).resolved()
     views = prepare_views(scene.mapping, cfg, progress=False)
     tr = Trainer(initial_map(scene, cfg, views, np.random.default_rng(0)), views, cfg, scene_extent(scene.mapping))
@@ -258,50 +248,16 @@ def _train_tiny(scene, **overrides):
     return tr, prepare_views(scene.queries, cfg, progress=False)
 
 
-def test_opacity_regulariser_thins_the_layers(tiny_scene):
-    """With the L1 opacity term, the same steps leave fewer half-transparent Gaussians
-    (lower mean opacity) and a held-out PSNR close to training without it."""
-    result = {}
-    for w in (0.0, 0.05):
-        tr, held_out = _train_tiny(tiny_scene, opacity_reg=w)
-        opac = torch.sigmoid(tr.params["opacity_logits"].detach())
-        result[w] = (float(opac.mean()), evaluate_views(tr, held_out)["psnr"])
-    # measured: mean opacity 0.291 -> 0.208, PSNR 24.63 -> 24.57 dB
-    assert result[0.05][0] < 0.8 * result[0.0][0], result
-    assert result[0.05][1] > result[0.0][1] - 1.0, result
-
-
 def test_opaque_term_makes_the_surfaces_opaque(tiny_scene):
     """With the L1 term on (1 - alpha), the same steps leave more of the held-out views'
-    pixels behind an opaque surface (rendered alpha >= 0.95, where landmarks are lifted);
-    with a threshold the term stops pulling a pixel once its alpha reaches it."""
+    pixels behind an opaque surface (rendered alpha >= 0.95, where landmarks are lifted)
+    at a held-out PSNR close to training without it."""
     result = {}
-    for w, thr in ((0.0, 1.0), (0.2, 1.0), (0.2, 0.5)):
-        tr, held_out = _train_tiny(tiny_scene, opaque_weight=w, opaque_threshold=thr)
+    for w in (0.0, 0.2):
+        tr, held_out = _train_tiny(tiny_scene, opaque_weight=w)
         with torch.no_grad():
             alphas = torch.cat([tr.render(v, features=False).alpha.flatten() for v in held_out])
-        result[(w, thr)] = (float((alphas >= 0.95).float().mean()), float((alphas >= 0.5).float().mean()),
-                            evaluate_views(tr, held_out)["psnr"])
-    # measured: share >= 0.95 / >= 0.5 / PSNR: none 0.19 / 0.979 / 24.94 dB, full 0.89 /
-    # 0.9999 / 24.55, threshold 0.5: 0.22 / 0.991 / 25.04
-    none, full, half = result[(0.0, 1.0)], result[(0.2, 1.0)], result[(0.2, 0.5)]
-    assert full[0] > none[0] + 0.3, result
-    assert full[2] > none[2] - 1.0, result
-    assert half[0] < full[0] - 0.4, result  # nothing pulls pixels past alpha 0.5 to 0.95
-    assert half[1] >= none[1], result
-
-
-def test_flat_term_flattens_the_gaussians(tiny_scene):
-    """With the scale-ratio term, the same steps leave flatter Gaussians (a smaller median
-    ratio of smallest to largest scale) and a held-out PSNR close to training without it;
-    the largest scale is held fixed in its gradient, so the discs do not grow."""
-    result = {}
-    for w in (0.0, 0.1):
-        tr, held_out = _train_tiny(tiny_scene, flat_weight=w)
-        s = tr.params["log_scales"].detach().exp()
-        ratio = s.min(dim=1).values / s.max(dim=1).values
-        result[w] = (float(ratio.median()), evaluate_views(tr, held_out)["psnr"], float(s.max(dim=1).values.median()))
-    # measured: median ratio 0.80 -> 0.41, largest scale 0.0766 -> 0.0762, PSNR 24.94 -> 24.37 dB
-    assert result[0.1][0] < 0.7 * result[0.0][0], result
-    assert result[0.1][1] > result[0.0][1] - 1.5, result
-    assert result[0.1][2] < 1.05 * result[0.0][2], result
+        result[w] = (float((alphas >= 0.95).float().mean()), evaluate_views(tr, held_out)["psnr"])
+    # share >= 0.95 / PSNR, seed 0: off 0.19 / 24.94 dB, on 0.89 / 24.55 dB
+    assert result[0.2][0] > result[0.0][0] + 0.3, result
+    assert result[0.2][1] > result[0.0][1] - 1.0, result

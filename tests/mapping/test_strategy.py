@@ -4,6 +4,7 @@ opacity reset, Adam moments that follow the surgery."""
 import torch
 
 from gsplatloc.mapping import DensifyConfig, DensifyStrategy
+from gsplatloc.mapping.strategy import GROW_GRAD2D
 from gsplatloc.render import rasterize
 
 # a 128x64 camera at the origin looking down +z; Gaussians at depth 4 (1 px = 0.04 m)
@@ -60,7 +61,7 @@ def test_densify_clone_split_prune():
     # the rasterizer's gradients are what the case needs: strong on 0 and 1, none on 3
     g_ndc = grad.norm(dim=-1) * W / 2
     assert out.visible[[0, 1, 3]].all()
-    assert (g_ndc[:2] > 100 * cfg.grow_grad2d).all() and g_ndc[3] == 0, g_ndc
+    assert (g_ndc[:2] > 100 * GROW_GRAD2D).all() and g_ndc[3] == 0, g_ndc
     assert msg.startswith("refine: +1 clone, +1 split, -1 pruned -> 5"), msg
     assert p["means"].shape[0] == 4 + 1 + 2 - 1 - 1  # +clone +2 halves -split original -pruned
     f = p["features"][:, 0].round().tolist()
@@ -83,7 +84,7 @@ def test_densify_respects_budget_and_reset():
     cfg = DensifyConfig(refine_start=0, refine_stop=3, refine_every=1, reset_every=2, max_gaussians=12)
     st = DensifyStrategy(cfg, scene_extent=5.0)
     grad, _, msg = _train_step(p, opt, st, 1, _ramp(W))
-    assert ((grad.norm(dim=-1) * W / 2) > cfg.grow_grad2d).all()  # all ten want to grow ...
+    assert ((grad.norm(dim=-1) * W / 2) > GROW_GRAD2D).all()  # all ten want to grow ...
     # ... the budget rises linearly over the window: 10 + (12 - 10) x 1/2 at step 1
     assert p["means"].shape[0] == 11, msg
     assert "opacity reset" not in msg

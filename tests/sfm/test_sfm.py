@@ -21,9 +21,9 @@ from gsplatloc.errors import SceneError
 from gsplatloc.geometry import look_at
 from gsplatloc.data import detect_format, load_scene
 from gsplatloc.data.scene import Camera
-from gsplatloc.sfm.pipeline import (
-    aligned_pose_errors, choose_matcher, is_numbered_sequence, run_sfm, sequential_pairs, similarity_align,
-)
+from gsplatloc.sfm.align import aligned_pose_errors, similarity_align
+from gsplatloc.sfm.pairs import choose_matcher, is_numbered_sequence, sequential_pairs
+from gsplatloc.sfm.pipeline import run_sfm
 from gsplatloc.synthetic import TEXTURES, make_room, render_view
 from gsplatloc.synthetic.textures import skimage_data_dir
 from gsplatloc.sfm.video import extract_frames, sharpness

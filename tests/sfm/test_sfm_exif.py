@@ -7,7 +7,8 @@ import numpy as np
 from PIL import Image
 
 from gsplatloc.data import load_scene
-from gsplatloc.sfm.pipeline import aligned_pose_errors, run_sfm
+from gsplatloc.sfm.align import aligned_pose_errors
+from gsplatloc.sfm.pipeline import run_sfm
 from gsplatloc.synthetic import render_view
 from test_sfm import FEATURES, corner_views
 

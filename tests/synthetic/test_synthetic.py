@@ -359,3 +359,14 @@ def test_existing_output(tiny_scene: Path):
     with pytest.raises(SceneError, match="already exists") as exc:
         make_scene(tiny_scene, **TINY)
     assert "\n" not in str(exc.value) and str(tiny_scene) in str(exc.value)
+
+
+def test_empty_existing_output_is_written(tmp_path: Path):
+    """An existing empty folder (what a writability check leaves) is written into; with
+    ``overwrite`` a non-empty one is replaced."""
+    (tmp_path / "empty").mkdir()
+    out = make_scene(tmp_path / "empty", seed=0, **TINY)
+    assert (out / "scene.json").is_file()
+    (out / "extra.txt").write_text("x")
+    make_scene(out, seed=0, overwrite=True, **TINY)
+    assert (out / "scene.json").is_file() and not (out / "extra.txt").exists()

@@ -16,22 +16,22 @@ from gsplatloc.util.device import check_device_name
 
 
 @pytest.mark.parametrize("make, field", [
-    (lambda: TrainConfig(feature_loss="subst"), "feature_loss"),
-    (lambda: TrainConfig(feature_init="random"), "feature_init"),
+    (lambda: TrainConfig(render_side=0), "render_side"),
+    (lambda: TrainConfig(feature_side=320.5), "feature_side"),
     (lambda: TrainConfig(iterations=0), "iterations"),
     (lambda: TrainConfig(iterations=10.5), "iterations"),
     (lambda: TrainConfig(sh_degree=4), "sh_degree"),
-    (lambda: TrainConfig(lambda_dssim=1.5), "lambda_dssim"),
-    (lambda: TrainConfig(lr_means=float("nan")), "lr_means"),
+    (lambda: TrainConfig(feature_fraction=1.5), "feature_fraction"),
+    (lambda: TrainConfig(opaque_weight=float("nan")), "opaque_weight"),
     (lambda: WarpConfig(solver="lm"), "solver"),
     (lambda: WarpConfig(iterations=(10, -1)), "iterations"),
-    (lambda: WarpConfig(min_alpha=2.0), "min_alpha"),
+    (lambda: WarpConfig(levels=0), "levels"),
     (lambda: LocalizerConfig(ratio=1.5), "ratio"),
     (lambda: LocalizerConfig(top_k=0), "top_k"),
     (lambda: LocalizerConfig(verify_ncc=3.0), "verify_ncc"),
     (lambda: LocalizerConfig(backend="opengl"), "backend"),
     (lambda: PnPConfig(min_inliers=0), "min_inliers"),
-    (lambda: PnPConfig(success_prob=1.5), "success_prob"),
+    (lambda: PnPConfig(max_reproj_error=-1.0), "max_reproj_error"),
     (lambda: DensifyConfig(refine_every=0), "refine_every"),
 ])
 def test_config_typos_fail_at_construction(make, field):
@@ -43,14 +43,16 @@ def test_config_typos_fail_at_construction(make, field):
 
 
 def test_literal_error_lists_the_choices():
-    with pytest.raises(ConfigError, match="'subset', 'downsample'"):
-        TrainConfig(feature_loss="full")
+    from gsplatloc.serve.config import ServeConfig
+
+    with pytest.raises(ConfigError, match="'coarse', 'base', 'fine'"):
+        ServeConfig(variant="full")
 
 
 def test_valid_configs_construct_and_replace():
     import dataclasses
 
-    cfg = TrainConfig(iterations=10, feature_loss="downsample", device="cpu")
+    cfg = TrainConfig(iterations=10, feature_weight=0.0, device="cpu")
     assert dataclasses.replace(cfg, iterations=20).iterations == 20
     with pytest.raises(ConfigError):
         dataclasses.replace(cfg, iterations=-1)  # replace re-validates

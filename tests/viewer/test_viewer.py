@@ -12,7 +12,8 @@ import pytest
 viser = pytest.importorskip("viser", reason="the viewer extra is not installed (pip install 'gsplatloc[viewer]')")
 
 from gsplatloc.geometry import camera_center, rotmat_to_quat  # noqa: E402
-from gsplatloc.viewer.app import FAILED_COLOR, GT_COLOR, Viewer  # noqa: E402
+from gsplatloc.viewer.app import Viewer  # noqa: E402
+from gsplatloc.viewer.records import FAILED_COLOR, GT_COLOR  # noqa: E402
 from gsplatloc.viewer.splats import select_splats  # noqa: E402
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -61,7 +62,7 @@ def test_splats_served(viewer, room_map):
     assert viewer.splats.num_total == len(gmap)
     # descriptor colouring through the GUI checkbox, and back
     rgb_before = handle.rgbs.copy()
-    viewer._feature_box.value = True
+    viewer.panel.feature_box.value = True
     assert np.abs(handle.rgbs.astype(int) - (viewer.splats.feature_rgbs * 255).round().astype(int)).max() <= 1
     assert not np.array_equal(handle.rgbs, rgb_before)
     viewer.set_feature_colors(False)
@@ -117,14 +118,14 @@ def test_query_panel(viewer, room_run):
     assert info["variant"] == "coarse" and info["localized"] and info["rendered"]
     assert math.isclose(info["translation_cm"], numbers[name]["translation_cm"], rel_tol=1e-4, abs_tol=1e-4)
     assert info["num_inliers"] == numbers[name]["num_inliers"]
-    assert viewer._query_dd.value == name
-    img, render, diff = viewer._img_query.image, viewer._img_render.image, viewer._img_diff.image
+    assert viewer.panel.query_dd.value == name
+    img, render, diff = viewer.panel.img_query.image, viewer.panel.img_render.image, viewer.panel.img_diff.image
     assert img.shape == render.shape == diff.shape and max(img.shape[:2]) == viewer.panel_side
     assert render.std() > 5 and diff.mean() < 128  # a real render, close to the image
     bad = next(iter(failed))
     info = viewer.select_query(bad)
     assert info["localized"] is False and info["reason"] == failed[bad] and not info["rendered"]
-    assert "not localized" in viewer._info.content
+    assert "not localized" in viewer.panel.info.content
 
 
 def test_live_hook(viewer, room_scene):
@@ -134,11 +135,11 @@ def test_live_hook(viewer, room_scene):
     q = viewer.queries[f.name]
     h = viewer.handles[f"/estimates/live/{q.key}"]
     np.testing.assert_allclose(h.position, camera_center(f.R, f.t + np.array([0.02, 0, 0])), atol=1e-6)
-    assert "live" in viewer._variant_dd.options
+    assert "live" in viewer.panel.variant_dd.options
     # a query the scene does not have: drawn with its own intrinsics and image
     img = f.load_image()
     viewer.add_estimate("phone.jpg", f.R, f.t, variant="live", K=f.K, image=img)
-    assert "phone.jpg" in viewer._query_dd.options
+    assert "phone.jpg" in viewer.panel.query_dd.options
     assert viewer.handles[f"/estimates/live/{viewer.queries['phone.jpg'].key}"].image is not None
     assert np.isnan(viewer.estimates["live"]["phone.jpg"].translation_cm)  # no ground truth
     assert viewer.select_query("phone.jpg", "live")["rendered"]

@@ -28,14 +28,14 @@ of ``undistort`` ("crop": no black border, "keep": same focal and centre).
 Depth: nerfstudio's per-frame ``depth_file_path`` (16-bit, ``depth_unit_scale_factor``
 scene units per value, default 1e-3).
 
-Initial points: ``ply_file_path`` (nerfstudio's sparse_pc.ply) when present. Otherwise
+Initial points: ``ply_file_path`` (nerfstudio's sparse_pc.ply) when present, read by
+:func:`~gsplatloc.data.pointcloud.read_point_cloud`. Otherwise
 ``num_random_points`` (default 20000) uniform random points in the volume common to the
 camera frusta: samples in the bounding box of the frusta (truncated at 1.5x the spread of
 the camera centres) are kept when they lie in at least 80 % as many frusta as the
 best-covered sample; a second pass samples the box of the first pass's survivors. For
-cameras around an object this is a ball around it (Blender lego: median radius 1.25,
-95 % within 1.7, where 3DGS's random init uses the cube +-1.3); for forward-facing
-cameras, the shared view up to that depth. Colours are random; the seed is ``seed``.
+cameras around an object this is a ball around it; for forward-facing cameras, the
+shared view up to that depth. Colours are random; the seed is ``seed``.
 """
 from __future__ import annotations
 
@@ -50,6 +50,7 @@ import numpy as np
 from ...errors import SceneError
 from ...geometry import is_rotation, opengl_c2w_to_w2c, orthonormalize
 from ..imageio import image_size
+from ..pointcloud import read_point_cloud
 from ..scene import Camera, Frame, Scene
 from .common import (UNDISTORT_MODES, UndistortMode, check_choice, distorted_pinhole, first_duplicate, scene_folder,
                      split_every)
@@ -184,27 +185,6 @@ def _frames(json_path: Path, undistort: str) -> tuple[list[Frame], dict]:
     return out, meta
 
 
-def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """x, y, z (and red, green, blue if present) of a PLY's vertices."""
-    from plyfile import PlyData
-
-    try:
-        v = PlyData.read(str(path))["vertex"]
-        xyz = np.stack([np.asarray(v[c], dtype=np.float64) for c in ("x", "y", "z")], axis=1)
-    except Exception as e:  # plyfile raises several types for bad files
-        raise SceneError(f"{path}: unreadable PLY point cloud ({type(e).__name__}: {e})") from None
-    names = v.data.dtype.names
-    if all(c in names for c in ("red", "green", "blue")):
-        rgb = np.stack([np.asarray(v[c]) for c in ("red", "green", "blue")], axis=1)
-        if rgb.dtype.kind == "f":
-            rgb = rgb * 255.0 if rgb.max() <= 1.0 else rgb
-        rgb = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
-    else:
-        rgb = np.full((len(xyz), 3), 128, np.uint8)
-    ok = np.all(np.isfinite(xyz), axis=1)
-    return xyz[ok], rgb[ok]
-
-
 def _in_frusta(X: np.ndarray, frames: list[Frame], far: float) -> np.ndarray:
     """Number of frusta (depth in (0, far], inside the image) containing each point."""
     count = np.zeros(len(X), np.int32)
@@ -305,7 +285,7 @@ def read(
         ply_path = main_json.parent / str(ply)
         if not ply_path.is_file():
             raise SceneError(f"{ply_path}: ply_file_path in {main_json.name} but absent")
-        points, colors = read_ply_points(ply_path)
+        points, colors = read_point_cloud(ply_path)
         source = f"ply_file_path {ply}"
     else:
         points, colors = random_points_in_frusta(mapping, int(num_random_points), seed)

@@ -4,8 +4,9 @@
     PHOTOS/test.txt             optional: query image names, one per line
 
 ``gsplatloc build-map PHOTOS --out MAP [--query-every K]`` reads such a folder: the
-first read runs :func:`gsplatloc.sfm.pipeline.run_sfm` into a cache folder *next to* the
-photos (never inside them), ``PHOTOS/../.<PHOTOS name>.gsplatloc-sfm/``:
+first read runs :func:`gsplatloc.sfm.pipeline.run_sfm` (imported on use: sfm builds on
+this package) into a cache folder *next to* the photos (never inside them),
+``PHOTOS/../.<PHOTOS name>.gsplatloc-sfm/``:
 
     scene/   the canonical scene (docs/formats.md), read with the colmap reader
     work/    SfM database and raw model
@@ -33,10 +34,9 @@ from pathlib import Path
 from typing import Optional
 
 from ...errors import SceneError
-from ...util import write_json
+from ...util import file_stamp, write_json
+from ..imageio import IMAGE_EXTENSIONS, list_images
 from ..scene import Scene
-from ...sfm.pairs import IMAGE_EXTENSIONS, MATCHERS, Matcher, list_images
-from ...sfm.pipeline import file_stamp, run_sfm
 from .common import UNDISTORT_MODES, UndistortMode, check_choice, read_name_list
 
 log = logging.getLogger(__name__)
@@ -80,7 +80,7 @@ def _read_queries(path: Path) -> Optional[list[str]]:
 def read(
     path: Path,
     query_every: Optional[int] = None,
-    matcher: Matcher = "auto",
+    matcher: str = "auto",
     sfm_max_side: Optional[int] = None,
     progress: bool = True,
     test_every: Optional[int] = None,
@@ -94,6 +94,8 @@ def read(
     sfm_max_side: resize the photos for SfM (the scene keeps that size).
     undistort: "crop" | "keep", for the colmap reader of the SfM scene.
     """
+    from ...sfm.pairs import MATCHERS
+    from ...sfm.pipeline import run_sfm  # sfm depends on data, so it is imported here, on use
     from . import colmap
 
     check_choice("matcher", matcher, MATCHERS)

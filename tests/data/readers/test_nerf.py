@@ -135,3 +135,32 @@ def test_nerf_bad_input(tmp_path):
     with pytest.raises(SceneError) as e:
         load_scene(root)
     one_line_error(e, "img1.png", "absent")
+
+
+def test_nerf_ply_is_read_by_the_point_cloud_reader(tmp_path):
+    """``ply_file_path`` goes through :func:`read_point_cloud`: float colours in [0, 1]
+    scaled, non-finite points dropped, a corrupt file a one-line error naming it."""
+    from plyfile import PlyData, PlyElement
+
+    from gsplatloc.data.pointcloud import read_point_cloud
+
+    root = tmp_path / "n"
+    poses = cameras_around(2)
+    frames = [{"file_path": f"img{i}.png", "transform_matrix": opengl_c2w(*p)} for i, p in enumerate(poses)]
+    for i in range(2):
+        write_png(root / f"img{i}.png", noise_image(16, 12, seed=i))
+    cloud = np.array([(0.1, 0.2, 0.3, 1.0, 0.0, 0.5), (np.nan, 0.0, 0.5, 0.2, 0.2, 0.2)],
+                     dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "f4"), ("green", "f4"), ("blue", "f4")])
+    PlyData([PlyElement.describe(cloud, "vertex")]).write(str(root / "pc.ply"))
+    (root / "transforms.json").write_text(json.dumps({"camera_angle_x": 0.8, "frames": frames,
+                                                      "ply_file_path": "pc.ply"}))
+    scene = load_scene(root, test_every=0)
+    points, colors = read_point_cloud(root / "pc.ply")
+    np.testing.assert_array_equal(scene.points, points)
+    np.testing.assert_array_equal(scene.colors, colors)
+    np.testing.assert_allclose(scene.points, [[0.1, 0.2, 0.3]], atol=1e-6)
+    np.testing.assert_array_equal(scene.colors, [[255, 0, 128]])
+    (root / "pc.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 2\nend_header\n1 2")
+    with pytest.raises(SceneError) as e:
+        load_scene(root, test_every=0)
+    one_line_error(e, "pc.ply")
