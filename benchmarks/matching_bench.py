@@ -49,7 +49,7 @@ def main() -> None:
     from gsplatloc.localize.fine import FINE_LANDMARK_SIMILARITY, FINE_RADIUS_PX, FINE_TOP_K
     from gsplatloc.localize.guided import guided_matches
     from gsplatloc.localize.matching import nearest_neighbours
-    from gsplatloc.render.cpp_backend import cpp_status
+    from gsplatloc.compiled import cpp_status
 
     ok, why = cpp_status()
     if not ok:

@@ -129,7 +129,7 @@ def run_scene(name: str, device: str, reps: int, backend: str = "torch") -> dict
     g = torch.Generator().manual_seed(1)
     pix = torch.randperm(width * height, generator=g)[: width * height // 16].to(device)
     if backend == "cpp":  # load the extension before the memory baseline
-        from gsplatloc.render.cpp_backend import cpp_status
+        from gsplatloc.compiled import cpp_status
 
         assert cpp_status()[0], cpp_status()[1]
     base_rss = _rss_mb() if device == "cpu" else 0.0
@@ -280,7 +280,7 @@ def main() -> None:
         "omp_wait_policy": args.omp_wait_policy,
     }
     if "cpp" in backends:  # build (or load) once here, so that no worker times a build
-        from gsplatloc.render.cpp_backend import cpp_status
+        from gsplatloc.compiled import cpp_status
 
         ok, why = cpp_status()
         out["cpp_status"] = why

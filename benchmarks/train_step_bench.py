@@ -6,11 +6,9 @@
 The map's Gaussians (e.g. one built by ``gsplatloc build-map``, ~80k with the CPU
 defaults) are trained further on the scene's mapping views with the CPU default loss
 (RGB L1 + SSIM, features on 1/16 of the pixels, sparse depth), past densification and
-with every SH degree active, so every step has the same size. The steps run twice in one process, with the compiled
-projection (``cpp_backend.FUSED_PROJECTION = True``, the default) and with the
-projection and SH colours in PyTorch autograd (``False``), interleaved in blocks, and
-reported side by side with their ratio; ``--profile N`` adds the top ``torch.profiler``
-entries (self CPU ms per step) of N steps of each.
+with every SH degree active, so every step has the same size: the median step time,
+and with ``--profile N`` the top ``torch.profiler`` entries (self CPU ms per step) of N
+steps.
 """
 from __future__ import annotations
 
@@ -37,7 +35,6 @@ def main() -> None:
     from gsplatloc.mapping.config import SH_INCREASE_EVERY
     from gsplatloc.mapping.targets import attach_sparse_depth, prepare_views, scene_extent
     from gsplatloc.mapping.trainer import Trainer
-    from gsplatloc.render import cpp_backend
 
     scene = load_scene(args.scene)
     cfg = TrainConfig(render_side=args.render_side, device="cpu").resolved()
@@ -46,35 +43,24 @@ def main() -> None:
     trainer = Trainer(GaussianMap.load(args.map), views, cfg, scene_extent(scene.mapping))
     # past densification and with every SH degree active: steps of one size
     trainer.step = max(cfg.densify.refine_stop, cfg.sh_degree * SH_INCREASE_EVERY) + 1
-    modes = {"compiled_projection": True, "torch_projection": False}
-    times: dict = {k: [] for k in modes}
     for _ in range(3):  # warm-up (and the extension's build on first use)
         trainer.train_step()
-    block = max(1, args.steps // 4)
-    while min(len(t) for t in times.values()) < args.steps:
-        for name, fused in modes.items():
-            cpp_backend.FUSED_PROJECTION = fused
-            for _ in range(block):
-                t0 = time.perf_counter()
-                trainer.train_step()
-                times[name].append(time.perf_counter() - t0)
+    times = []
+    for _ in range(args.steps):
+        t0 = time.perf_counter()
+        trainer.train_step()
+        times.append(time.perf_counter() - t0)
     out = {"scene": scene.name, "gaussians": trainer.num_gaussians, "render_side": args.render_side,
-           "threads": torch.get_num_threads(), "steps": args.steps}
-    for name in modes:
-        out[f"{name}_step_s"] = round(statistics.median(times[name]), 4)
-    out["ratio"] = round(out["compiled_projection_step_s"] / out["torch_projection_step_s"], 3)
+           "threads": torch.get_num_threads(), "steps": args.steps,
+           "step_s": round(statistics.median(times), 4)}
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        for name, fused in modes.items():
-            cpp_backend.FUSED_PROJECTION = fused
-            with profile(activities=[ProfilerActivity.CPU]) as prof:
-                for _ in range(args.profile):
-                    trainer.train_step()
-            rows = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:12]
-            out[f"{name}_profile_ms_per_step"] = {
-                e.key: round(e.self_cpu_time_total / 1e3 / args.profile, 2) for e in rows}
-    cpp_backend.FUSED_PROJECTION = True
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(args.profile):
+                trainer.train_step()
+        rows = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:12]
+        out["profile_ms_per_step"] = {e.key: round(e.self_cpu_time_total / 1e3 / args.profile, 2) for e in rows}
     print(json.dumps(out))
 
 

@@ -30,6 +30,7 @@ from test_render import _maxdiff, _reference, _tiny_scene, make_scene
 
 rasterize_mod = importlib.import_module("gsplatloc.render.rasterize")  # not the function
 cpp_backend = importlib.import_module("gsplatloc.render.cpp_backend")
+compiled = importlib.import_module("gsplatloc.compiled")  # the extension's loader
 ENV = rasterize_mod.BACKEND_ENV
 GRAD_KEYS = ("means", "quats", "scales", "opacities", "colors", "features", "background",
              "viewmat")
@@ -39,7 +40,7 @@ OUT_KEYS = ("rgb", "depth", "alpha", "features")
 
 
 def test_extension_builds_and_auto_selects_it(monkeypatch):
-    ok, why = cpp_backend.cpp_status()
+    ok, why = compiled.cpp_status()
     assert ok, why
     monkeypatch.delenv(ENV, raising=False)
     assert rasterize_mod.resolve_backend("auto", "cpu") == "cpp"
@@ -48,7 +49,7 @@ def test_extension_builds_and_auto_selects_it(monkeypatch):
 
 
 def test_import_builds_nothing():
-    code = ("import sys, gsplatloc.render as r, gsplatloc.render.cpp_backend as c; "
+    code = ("import sys, gsplatloc.render as r, gsplatloc.compiled as c; "
             "assert not c._state; assert 'torch.utils.cpp_extension' not in sys.modules; "
             "assert not any(m.startswith('gsplatloc_render_cpu') for m in sys.modules)")
     subprocess.run([sys.executable, "-c", code], check=True)
@@ -63,18 +64,18 @@ def test_checkouts_of_the_same_code_share_one_build(tmp_path, monkeypatch):
     for d in (a, b):
         d.mkdir()
         (d / "k.cpp").write_text("int f() { return 1; }\n")
-    name_a, dir_a = cpp_backend._build_dir([a / "k.cpp"])
-    name_b, dir_b = cpp_backend._build_dir([b / "k.cpp"])
+    name_a, dir_a = compiled._build_dir([a / "k.cpp"])
+    name_b, dir_b = compiled._build_dir([b / "k.cpp"])
     assert name_a == name_b and dir_a == dir_b
-    (staged,) = cpp_backend._staged_sources([a / "k.cpp"], tmp_path / name_a)
+    (staged,) = compiled._staged_sources([a / "k.cpp"], tmp_path / name_a)
     assert staged.parent == tmp_path / name_a / "src" and staged.read_text() == (a / "k.cpp").read_text()
     stamp = staged.stat().st_mtime_ns
-    assert cpp_backend._staged_sources([b / "k.cpp"], tmp_path / name_a) == [staged]
+    assert compiled._staged_sources([b / "k.cpp"], tmp_path / name_a) == [staged]
     assert staged.stat().st_mtime_ns == stamp  # not rewritten: no rebuild
     (b / "k.cpp").write_text("int f() { return 2; }\n")
-    assert cpp_backend._build_dir([b / "k.cpp"])[0] != name_a
-    monkeypatch.setattr(cpp_backend.torch, "__file__", str(tmp_path / "venv2" / "torch" / "__init__.py"))
-    assert cpp_backend._build_dir([a / "k.cpp"])[0] != name_a
+    assert compiled._build_dir([b / "k.cpp"])[0] != name_a
+    monkeypatch.setattr(compiled.torch, "__file__", str(tmp_path / "venv2" / "torch" / "__init__.py"))
+    assert compiled._build_dir([a / "k.cpp"])[0] != name_a
 
 
 def test_the_pypi_ninja_builds_whatever_ninja_is_on_path(tmp_path, monkeypatch):
@@ -89,16 +90,16 @@ def test_the_pypi_ninja_builds_whatever_ninja_is_on_path(tmp_path, monkeypatch):
     fake.chmod(0o755)
     monkeypatch.setenv("PATH", f"{other}{os.pathsep}{os.environ.get('PATH', '')}")
     assert shutil.which("ninja") == str(fake)
-    cpp_backend._ensure_ninja_on_path()
+    compiled._ensure_ninja_on_path()
     assert Path(shutil.which("ninja")).parent == Path(ninja.BIN_DIR)
     before = os.environ["PATH"]
-    cpp_backend._ensure_ninja_on_path()
+    compiled._ensure_ninja_on_path()
     assert os.environ["PATH"] == before  # not prepended twice
 
 
 @pytest.fixture()
 def built():
-    ok, why = cpp_backend.cpp_status()
+    ok, why = compiled.cpp_status()
     if not ok:
         pytest.skip(f"compiled backend unavailable: {why} (test_extension_builds fails)")
 
@@ -211,7 +212,7 @@ def test_backward_reuses_the_forward_binning(built, monkeypatch):
     """The forward hands its binning (packed Gaussians [M,9], tile offsets, tile lists)
     to the backward; binned again from scratch (none passed) the gradients are the same
     bits, and a binning that does not fit the inputs is refused."""
-    ext = cpp_backend._ext()
+    ext = compiled.extension()
     calls = []
 
     class Spy:
@@ -222,7 +223,7 @@ def test_backward_reuses_the_forward_binning(built, monkeypatch):
             calls.append(args)
             return ext.backward(*args)
 
-    monkeypatch.setitem(cpp_backend._state, "ext", Spy())
+    monkeypatch.setitem(compiled._state, "ext", Spy())
     scene = make_scene(700, 75, 41, seed=21, D=64)
     _grads(scene, "cpp")
     assert len(calls) == 1
@@ -621,7 +622,7 @@ def test_cpp_backend_projection_paths(built):
 @pytest.fixture()
 def fresh_status(monkeypatch):
     """A process state in which the extension has not been loaded yet."""
-    monkeypatch.setattr(cpp_backend, "_state", {})
+    monkeypatch.setattr(compiled, "_state", {})
     monkeypatch.delenv(ENV, raising=False)
     return monkeypatch
 
@@ -630,7 +631,7 @@ def test_fallback_when_the_build_fails(fresh_status):
     def broken(verbose=False):
         raise RuntimeError("Error building extension: c++: command not found")
 
-    fresh_status.setattr(cpp_backend, "load_extension", broken)
+    fresh_status.setattr(compiled, "load_extension", broken)
     scene = make_scene(150, 37, 23, seed=1, D=5)
     with pytest.warns(RuntimeWarning, match="command not found") as rec:
         out = _render(scene, "auto")
@@ -653,7 +654,7 @@ def test_environment_variable(fresh_status, built):
     with pytest.raises(rasterize_mod.BackendUnavailableError, match="CPU tensors"):
         rasterize_mod.resolve_backend("auto", "cuda")
     fresh_status.setenv(ENV, "torch")  # disables the compiled backend: never even built
-    fresh_status.setattr(cpp_backend, "_state", {})
+    fresh_status.setattr(compiled, "_state", {})
     fresh_status.setattr(rasterize_mod, "cpp_status", lambda: pytest.fail("probed"))
     assert rasterize_mod.resolve_backend("auto", "cpu") == "torch"
     with pytest.raises(rasterize_mod.BackendUnavailableError, match="disabled"):

@@ -192,7 +192,8 @@ def cmd_view(args: argparse.Namespace) -> int:
 
     scene = load_scene(args.scene, format=args.format) if args.scene is not None else None
     viewer = Viewer(args.map, scene=scene, poses=args.poses, report=args.report, host=args.host, port=args.port,
-                    max_splats=args.max_splats, cut=args.cut, device=resolve_device(args.device))
+                    max_splats=args.max_splats, cut=args.cut, max_splat_size=args.max_splat_size,
+                    thumbnails=args.thumbnails, device=resolve_device(args.device))
     print(f"viewer: {viewer.url} ({len(viewer.splats)} of {viewer.splats.num_total} Gaussians); Ctrl-C to stop",
           flush=True)
     import signal

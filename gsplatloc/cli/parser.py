@@ -143,6 +143,10 @@ def _add_view(sub) -> None:
     p.add_argument("--max-splats", type=_positive_int, default=300_000,
                    help="level of detail: at most N Gaussians, the most visible (default 300000)")
     p.add_argument("--cut", type=float, default=1.0, help="hide Gaussians above this fraction of the height (0..1)")
+    p.add_argument("--max-splat-size", type=float, default=98.0, metavar="PERCENTILE",
+                   help="hide Gaussians whose largest axis is above this percentile of all (0..100; default 98, "
+                        "100: none): the few large background splats")
+    p.add_argument("--thumbnails", action="store_true", help="show the cameras' images on their frusta")
     p.add_argument("--device", default="cpu", help="device for the query panel's renders")
     _add_scene_options(p)
 

@@ -65,7 +65,7 @@ def guided_matches(kp_uv: np.ndarray, kp_desc: torch.Tensor, pt_uv: np.ndarray, 
     if len(kp_uv) == 0 or len(pt_uv) == 0:
         return empty, empty, np.zeros(0)
     if _use_cpp(backend, kp_desc, pt_desc):
-        from ..render.cpp_backend import guided_best
+        from .kernels import guided_best
 
         return _select(*guided_best(kp_uv, kp_desc, pt_uv, pt_desc, radius, max_candidates), min_similarity, ratio)
     from scipy.spatial import cKDTree
@@ -99,7 +99,7 @@ def _select(j1: np.ndarray, s1: np.ndarray, s2: np.ndarray, min_similarity: floa
 
 
 def _use_cpp(backend: str, kp_desc: torch.Tensor, pt_desc: torch.Tensor) -> bool:
-    from ..render.cpp_backend import float32_cpu, use_compiled
+    from ..compiled import float32_cpu, use_compiled
 
     return use_compiled(backend, float32_cpu(kp_desc, pt_desc),
                         "guided matching backend='cpp' needs float32 CPU descriptors", "python")

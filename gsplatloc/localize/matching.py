@@ -5,7 +5,7 @@ Gaussian), argmax per keypoint, with an optional Lowe ratio test (the paper appl
 none). Fine without landmarks: query keypoints against a rendered feature map.
 
 On CPU float32 tensors the search runs in the compiled extension
-(``gsplatloc.render.cpp_backend.nearest_top2``: one pass, no [K, N] similarity matrix,
+(``gsplatloc.localize.kernels.nearest_top2``: one pass, no [K, N] similarity matrix,
 the same matches; ``benchmarks/matching_bench.py``); the PyTorch path is the reference
 and serves CUDA.
 """
@@ -36,7 +36,7 @@ Backend = Literal["auto", "cpp", "torch"]
 def _use_cpp(backend: Backend, desc: torch.Tensor, targets: torch.Tensor) -> bool:
     """Whether the compiled search serves (``auto``: CPU float32 inputs and the extension
     loads; ``cpp``: required, with a clear error)."""
-    from ..render.cpp_backend import float32_cpu, use_compiled
+    from ..compiled import float32_cpu, use_compiled
 
     return use_compiled(backend, float32_cpu(desc, targets),
                         "matching backend='cpp' needs float32 CPU descriptors and targets")
@@ -50,7 +50,7 @@ def nearest_neighbours(desc: torch.Tensor, targets: torch.Tensor, chunk: int = 8
     tie keeps the lower index. PyTorch: in chunks of ``chunk`` targets; see
     :func:`_use_cpp` for the compiled path."""
     if _use_cpp(backend, desc, targets):
-        from ..render.cpp_backend import nearest_top2
+        from .kernels import nearest_top2
 
         return nearest_top2(desc, targets, second)
     K = desc.shape[0]

@@ -118,7 +118,7 @@ def _terms_torch(level: _Level, pose, k: float, n_par: int, jacobian: bool) -> _
 
 def _terms_cpp(level: _Level, pose, k: float, n_par: int, jacobian: bool) -> _Terms:
     """:class:`_Terms` from the compiled kernel (float64 CPU)."""
-    from ..render.cpp_backend import warp_terms
+    from .kernels import warp_terms
 
     Rr, tr, ab = pose
     H, g, huber_sum, n_ok = warp_terms(level.X, level.ref, level.query_hwc, level.K, Rr, tr, ab, k, n_par, jacobian)
@@ -127,7 +127,7 @@ def _terms_cpp(level: _Level, pose, k: float, n_par: int, jacobian: bool) -> _Te
 
 def _use_cpp(cfg: WarpConfig, device: torch.device, dtype: torch.dtype) -> bool:
     """Whether levels on ``device`` in ``dtype`` are evaluated by the compiled kernel."""
-    from ..render.cpp_backend import use_compiled
+    from ..compiled import use_compiled
 
     return use_compiled(cfg.backend, device.type == "cpu" and dtype == torch.float64,
                         "WarpConfig.backend='cpp' needs CPU tensors (the warp runs in float64 there)")

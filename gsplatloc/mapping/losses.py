@@ -77,7 +77,8 @@ def ssim(x: Tensor, y: Tensor, window: int = 11, backend: str = "auto") -> Tenso
     if min(x.shape[0], x.shape[1]) <= window // 2:
         raise ValueError(f"ssim: the image ({x.shape[1]}x{x.shape[0]}) must be larger than window // 2 = "
                          f"{window // 2}")
-    from ..render.cpp_backend import ssim_cpp, use_compiled
+    from .kernels import ssim_cpp
+    from ..compiled import use_compiled
 
     usable = (x.device.type == "cpu" and y.device.type == "cpu" and x.dtype == y.dtype
               and x.dtype in (torch.float32, torch.float64) and not (y.requires_grad and torch.is_grad_enabled()))

@@ -32,7 +32,8 @@ from torch import Tensor
 
 from ..errors import GsplatlocError
 from .composite import ALPHA_MIN, composite
-from .cpp_backend import composite_cpp, cpp_status, project_cpp
+from .cpp_backend import composite_cpp, project_cpp
+from ..compiled import cpp_status
 from .gsplat_backend import gsplat_status, rasterize_gsplat
 from .output import RenderOutput
 from .projection import project_gaussians
@@ -71,7 +72,7 @@ def resolve_backend(backend: str = "auto", device=None) -> str:
 
     "auto" -> ``GSPLATLOC_RENDER_BACKEND`` if set to torch / cpp / gsplat, else gsplat on
     CUDA when it is usable (see :func:`gsplat_status`), cpp on CPU when the compiled
-    backend builds and loads (see :func:`~.cpp_backend.cpp_status`), else torch (a
+    backend builds and loads (see :func:`gsplatloc.compiled.cpp_status`), else torch (a
     one-time warning says why not). An explicit "gsplat" or "cpp" that cannot run raises
     :class:`BackendUnavailableError`.
     """

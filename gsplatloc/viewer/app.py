@@ -21,9 +21,6 @@ from .splats import DEFAULT_MAX_SPLAT_SIZE, DEFAULT_MAX_SPLATS, cut_mask, size_m
 
 # mapping frusta are drawn at this fraction of the query frusta's size
 MAPPING_FRUSTUM = 0.8
-# frusta this many frustum depths from the first view's camera carry no thumbnail: it
-# would cover the first view
-CLEAR_AROUND_START = 2.0
 
 
 class Viewer:
@@ -38,7 +35,8 @@ class Viewer:
     frusta shown (evenly subsampled). ``cut``: hide Gaussians above this fraction of the
     map's height (along the scene's up direction; 1: none), to look into a room.
     ``max_splat_size``: hide Gaussians whose largest axis is above this percentile of
-    them (100: none).
+    them (100: none). ``thumbnails``: show the cameras' images on their frusta (off: the
+    frusta facing the first view would cover it).
 
     The first view (``first_view``) is the scene's first mapping camera: its pose and
     vertical field of view; without a scene, the map's centre seen from above one side.
@@ -53,7 +51,7 @@ class Viewer:
     def __init__(self, map, scene=None, poses=None, report=None, host: str = "127.0.0.1", port: int = 8080,
                  *, max_splats: Optional[int] = DEFAULT_MAX_SPLATS, max_cameras: int = 300, thumb_side: int = 128,
                  panel_side: int = 320, cut: float = 1.0, max_splat_size: float = DEFAULT_MAX_SPLAT_SIZE,
-                 device: str = "cpu", verbose: bool = False):
+                 thumbnails: bool = False, device: str = "cpu", verbose: bool = False):
         viser = require_viser()
         self.map, self.scene = _load_map(map, device), _load_scene(scene)
         self.thumb_side, self.panel_side, self.max_cameras = int(thumb_side), int(panel_side), int(max_cameras)
@@ -69,11 +67,14 @@ class Viewer:
         self.frame = scene_frame(self.splats.centers, frames)
         self._heights = self.splats.centers.astype(np.float64) @ self.frame.up
         self._cut, self._max_splat_size, self._feature_colors = float(cut), float(max_splat_size), False
+        self._thumbnails = bool(thumbnails)
+        self._thumb_sources: dict[str, Any] = {}  # frustum name -> its frame (or image)
+        self._thumbs: dict[str, Optional[np.ndarray]] = {}
         self.first_view = self._first_view()
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         try:
             self.server.scene.set_up_direction(tuple(float(v) for v in self.frame.up))
-            self.panel = Panel(self, self._cut, self._max_splat_size, self.panel_side)
+            self.panel = Panel(self, self._cut, self._max_splat_size, self._thumbnails, self.panel_side)
             self._add_map()
             self._add_scene_cameras()
             self._load_estimates()
@@ -169,8 +170,17 @@ class Viewer:
         with self._lock:
             if float(percentile) != self._max_splat_size:
                 self._max_splat_size = float(percentile)
-                self.panel.size_slider.value = float(np.clip(self._max_splat_size, 50.0, 100.0))
+                self.panel.size_slider.value = float(np.clip(self._max_splat_size, 0.0, 100.0))
                 self._update_splats()
+
+    def set_thumbnails(self, on: bool) -> None:
+        """Show the mapping cameras' and queries' images on their frusta, or not."""
+        with self._lock:
+            if bool(on) != self._thumbnails:
+                self._thumbnails = bool(on)
+                self.panel.thumb_box.value = self._thumbnails
+                for name in self._thumb_sources:
+                    self.handles[name].image = self._thumb(name)
 
     def visible_mask(self) -> np.ndarray:
         """Bool [M]: the splats shown (below the cut and within the size limit)."""
@@ -233,9 +243,10 @@ class Viewer:
         if len(mapping) > self.max_cameras:
             mapping = [mapping[i] for i in np.linspace(0, len(mapping) - 1, self.max_cameras).round().astype(int)]
         for i, f in enumerate(mapping):
-            image = None if self._near_start(f.center) else thumbnail(f, self.thumb_side)
-            add_frustum(sc, self.handles, f"/cameras/mapping/{i:05d}", f.R, f.t, f, MAPPING_COLOR,
-                        MAPPING_FRUSTUM * self.frame.frustum_scale, image=image)
+            name = f"/cameras/mapping/{i:05d}"
+            self._thumb_sources[name] = f
+            add_frustum(sc, self.handles, name, f.R, f.t, f, MAPPING_COLOR, MAPPING_FRUSTUM * self.frame.frustum_scale,
+                        image=self._thumb(name))
         for f in self.scene.queries:
             q = Query(f.name, f"{len(self.queries):05d}_{safe_key(f.name)}", f.R, f.t, f.K, f.camera.width,
                       f.camera.height, frame=f)
@@ -243,15 +254,19 @@ class Viewer:
             self._draw_gt(q)
         self.panel.set_queries(self.queries)
 
-    def _near_start(self, center: np.ndarray) -> bool:
-        """Whether a camera centred at ``center`` [3] is where the first view starts."""
-        return float(np.linalg.norm(center - self.first_view.position)) <= CLEAR_AROUND_START * self.frame.frustum_scale
+    def _thumb(self, name: str) -> Optional[np.ndarray]:
+        """Frustum ``name``'s thumbnail while thumbnails are on (read once), else None."""
+        if not self._thumbnails:
+            return None
+        if name not in self._thumbs:
+            self._thumbs[name] = thumbnail(self._thumb_sources[name], self.thumb_side)
+        return self._thumbs[name]
 
     def _draw_gt(self, q: Query) -> None:
-        near = self._near_start(q.frame.center) if q.frame is not None else False
-        image = None if near else thumbnail(q.frame if q.frame is not None else q.image, self.thumb_side)
-        h = add_frustum(self.server.scene, self.handles, f"/queries/gt/{q.key}", q.R, q.t, q, GT_COLOR,
-                        self.frame.frustum_scale, image=image)
+        name = f"/queries/gt/{q.key}"
+        self._thumb_sources[name] = q.frame if q.frame is not None else q.image
+        h = add_frustum(self.server.scene, self.handles, name, q.R, q.t, q, GT_COLOR, self.frame.frustum_scale,
+                        image=self._thumb(name))
         h.on_click(lambda _e, n=q.name: self.select_query(n))
 
     def _new_query(self, name: str, K, image) -> Query:

@@ -13,21 +13,21 @@ from .records import NONE
 
 class Panel:
     """The GUI of ``viewer`` (a :class:`~gsplatloc.viewer.app.Viewer`): its widgets call
-    the viewer's ``set_feature_colors``, ``set_cut``, ``set_max_splat_size`` and
-    ``select_query``; the viewer writes the panel's texts and images."""
+    the viewer's ``set_feature_colors``, ``set_cut``, ``set_max_splat_size``,
+    ``set_thumbnails`` and ``select_query``; the viewer writes the panel's texts and images."""
 
-    def __init__(self, viewer, cut: float, max_splat_size: float, panel_side: int):
+    def __init__(self, viewer, cut: float, max_splat_size: float, thumbnails: bool, panel_side: int):
         self.viewer, self.gui = viewer, viewer.server.gui
         self.variant_boxes: dict = {}
         self.selecting = False  # set while the viewer moves the dropdowns itself
-        self._map_folder(cut, max_splat_size)
+        self._map_folder(cut, max_splat_size, thumbnails)
         self.est_folder = self.gui.add_folder("Estimates", order=2)
         with self.est_folder:
             self.gui.add_markdown("frusta per variant; lines to the ground truth coloured by error "
                                   "(green <= 1 cm / 1 deg, red >= 10 cm / 5 deg); red ground truth: not localized")
         self._query_folder(panel_side)
 
-    def _map_folder(self, cut: float, max_splat_size: float) -> None:
+    def _map_folder(self, cut: float, max_splat_size: float, thumbnails: bool) -> None:
         gui, v = self.gui, self.viewer
         with gui.add_folder("Map", order=0):
             self.splat_md = gui.add_markdown("")
@@ -37,16 +37,19 @@ class Panel:
                                              initial_value=min(cut, 1.0),
                                              hint="hide Gaussians above this fraction of the map's height")
             self.size_slider = gui.add_slider(
-                "Max splat size (percentile)", min=50.0, max=100.0, step=0.5,
-                initial_value=float(np.clip(max_splat_size, 50.0, 100.0)),
+                "Max splat size (percentile)", min=0.0, max=100.0, step=0.5,
+                initial_value=float(np.clip(max_splat_size, 0.0, 100.0)),
                 hint="hide Gaussians whose largest axis is above this percentile of all (100: none)")
             cams = gui.add_checkbox("Mapping cameras", initial_value=True)
             gts = gui.add_checkbox("Query ground truth", initial_value=True)
+            self.thumb_box = gui.add_checkbox("Camera thumbnails", initial_value=thumbnails,
+                                              hint="the cameras' images on their frusta")
         self.feature_box.on_update(lambda _e: v.set_feature_colors(self.feature_box.value))
         self.cut_slider.on_update(lambda _e: v.set_cut(self.cut_slider.value))
         self.size_slider.on_update(lambda _e: v.set_max_splat_size(self.size_slider.value))
         cams.on_update(lambda _e: setattr(v.handles["/cameras/mapping"], "visible", cams.value))
         gts.on_update(lambda _e: setattr(v.handles["/queries/gt"], "visible", gts.value))
+        self.thumb_box.on_update(lambda _e: v.set_thumbnails(self.thumb_box.value))
 
     def _query_folder(self, panel_side: int) -> None:
         gui = self.gui

@@ -13,7 +13,7 @@ DEFAULT_MAX_SPLATS = 300_000
 MIN_OPACITY = 0.005
 #: default size limit: Gaussians whose largest axis is above this percentile are hidden
 #: (the few large background splats that otherwise cover the view)
-DEFAULT_MAX_SPLAT_SIZE = 97.0
+DEFAULT_MAX_SPLAT_SIZE = 98.0
 # viser stores covariances as float16: keep them inside its range
 _MIN_SCALE, _MAX_SCALE = 3e-4, 200.0
 

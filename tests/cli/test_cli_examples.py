@@ -1,5 +1,6 @@
-"""Every example command line of docs/cli.md runs, as a real ``gsplatloc`` subprocess, on
-the generated room; and the README's Python example runs as written.
+"""Every example command line of docs/cli.md (and of the README) runs, as a real
+``gsplatloc`` subprocess, on the generated room; and the README's Python example runs as
+written.
 
 The examples' placeholders (SCENE, MAP, POSES.txt, ...; docs/cli.md lists them) become
 the session fixture's paths, every ``--out`` a fresh path, and the settings small: 30
@@ -35,7 +36,6 @@ ITERATIONS = "30"
 MAP_ITERATIONS = "150"
 #: examples that take longer (structure from motion, the full-size room)
 SLOW = ("gsplatloc sfm ", "gsplatloc make-scene ", "gsplatloc build-map PHOTOS")
-SLOW_EXACT = ("gsplatloc demo",)
 #: background commands and the HTTP path that answers once they are up
 SERVERS = {"serve": "/v1/health", "view": "/"}
 
@@ -57,7 +57,8 @@ def python_examples(path: Path = ROOT / "README.md") -> list[str]:
     return re.findall(r"^```python\n(.*?)^```", path.read_text(), flags=re.S | re.M)
 
 
-EXAMPLES = doc_examples()
+#: docs/cli.md's examples, then the README's that are not among them
+EXAMPLES = list(dict.fromkeys(doc_examples() + doc_examples(ROOT / "README.md")))
 
 
 def _free_port() -> int:
@@ -125,7 +126,7 @@ def fixture_paths(tmp_path_factory) -> dict:
     from gsplatloc.synthetic import make_scene
 
     root = tmp_path_factory.mktemp("cli_examples")
-    scene = make_scene(root / "scene", seed=3, **ROOM)
+    scene = make_scene(root / "scene", seed=0, **ROOM)  # seed 0: the demo's room, see test_cli_example_runs
     map_dir = root / "map"
     _run(["build-map", str(scene), "--out", str(map_dir), "--iterations", MAP_ITERATIONS, "--device", "cpu",
           "--no-exposure"], root)
@@ -151,8 +152,6 @@ def concrete(example: str, paths: dict, work: Path) -> list[str]:
         out.append(a)
     if command in ("build-map", "demo") and "--iterations" not in out:
         out += ["--iterations", ITERATIONS]
-    if command == "demo" and "--scene" not in out:
-        out += ["--max-side", "160"]  # the full-size generated room, matched at a small size
     if command != "make-scene" and command != "sfm":
         out += ["--device", "cpu"]
     return out
@@ -193,7 +192,7 @@ def _serve_in_background(args: list[str], path: str, cwd: Path) -> str:
 
 
 def _params() -> list:
-    return [pytest.param(ex, marks=[pytest.mark.slow] if ex.startswith(SLOW) or ex in SLOW_EXACT else [],
+    return [pytest.param(ex, marks=[pytest.mark.slow] if ex.startswith(SLOW) else [],
                          id=ex[len("gsplatloc "):][:60]) for ex in EXAMPLES]
 
 
@@ -213,6 +212,11 @@ def test_cli_example_runs(example, fixture_paths, tmp_path):
         if command == "serve":
             assert json.loads(body)["status"] == "ok"
         return
+    if command == "demo" and "--scene" not in args:
+        # the demo reuses DIR/scene when it holds the generated room of its seed: here the
+        # fixture's small room (seed 0), so that the run takes seconds (make-scene's example
+        # writes the full-size room)
+        shutil.copytree(fixture_paths["SCENE"], tmp_path / "demo_out" / "scene")
     _run(args, tmp_path)
     if "--out" in args:
         out = Path(args[args.index("--out") + 1])

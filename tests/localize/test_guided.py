@@ -11,7 +11,7 @@ from gsplatloc.geometry import rotation_from_axis_angle
 from gsplatloc.localize import Localizer, LocalizerConfig
 from gsplatloc.localize.guided import guided_matches, project_points
 from gsplatloc.mapping import GaussianMap
-from gsplatloc.render.cpp_backend import cpp_status
+from gsplatloc.compiled import cpp_status
 from helpers import pose_errors
 
 BACKENDS = ["python", pytest.param("cpp", marks=pytest.mark.skipif(not cpp_status()[0],

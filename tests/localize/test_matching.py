@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from gsplatloc.localize.matching import match_descriptors, nearest_neighbours
-from gsplatloc.render.cpp_backend import cpp_status
+from gsplatloc.compiled import cpp_status
 
 needs_cpp = pytest.mark.skipif(not cpp_status()[0], reason="compiled CPU backend unavailable")
 

@@ -128,7 +128,7 @@ def test_photometric_jacobian_matches_autograd(ab):
 
 
 def _cpp_or_skip():
-    from gsplatloc.render.cpp_backend import cpp_status
+    from gsplatloc.compiled import cpp_status
 
     ok, why = cpp_status()
     if not ok:

@@ -53,7 +53,7 @@ def test_ssim_rejects_mismatched_shapes():
 
 
 def _cpp_or_skip():
-    from gsplatloc.render.cpp_backend import cpp_status
+    from gsplatloc.compiled import cpp_status
 
     ok, why = cpp_status()
     if not ok:

@@ -18,18 +18,28 @@ import time
 from pathlib import Path
 from typing import Optional
 
-CHROMIUM = "/usr/bin/chromium"
+#: executables tried on PATH, in turn
+BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--enable-unsafe-swiftshader", "--hide-scrollbars", "--mute-audio"]
 
 
+def find_chromium() -> Optional[str]:
+    """The first of :data:`BROWSERS` on PATH, or None."""
+    return next((p for p in map(shutil.which, BROWSERS) if p), None)
+
+
 class Chromium:
     """One headless browser with one page (``with Chromium(width, height) as b:``)."""
 
-    def __init__(self, width: int = 1280, height: int = 800, executable: str = CHROMIUM, timeout: float = 30.0):
+    def __init__(self, width: int = 1280, height: int = 800, executable: Optional[str] = None,
+                 timeout: float = 30.0):
         from websockets.sync.client import connect
 
+        executable = executable or find_chromium()
+        if executable is None:
+            raise RuntimeError(f"no headless browser on PATH (tried {', '.join(BROWSERS)})")
         self._profile = tempfile.mkdtemp(prefix="gsplatloc-chromium-")
         self.console: list[str] = []
         self.proc = subprocess.Popen(
@@ -99,6 +109,11 @@ class Chromium:
             time.sleep(0.25)
         return False
 
+    def hide_notifications(self) -> None:
+        """Hide the page's notifications (viser's software-WebGL notice covers the canvas)."""
+        self.evaluate("document.head.insertAdjacentHTML('beforeend', "
+                      "'<style>.mantine-Notifications-root { display: none !important; }</style>')")
+
     def screenshot(self, path: Optional[Path] = None) -> bytes:
         png = base64.b64decode(self.send("Page.captureScreenshot", format="png")["data"])
         if path is not None:
@@ -148,6 +163,24 @@ def canvas_std(png: bytes, box=None) -> float:
     h, w = img.shape
     x0, y0, x1, y1 = box or (0, int(0.25 * h), int(0.70 * w), h)
     return float(img[y0:y1, x0:x1].std())
+
+
+def grey_ncc(png: bytes, reference, size: tuple[int, int] = (64, 48), skip_top: float = 0.1) -> float:
+    """Normalised cross-correlation of a screenshot and a ``reference`` RGB image, both
+    grey and resized to ``size`` (w, h), without their top ``skip_top`` (viser's
+    connection badge). 1: alike up to brightness and contrast; ~0: unrelated."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    def grey(img: Image.Image) -> np.ndarray:
+        g = np.asarray(img.convert("L").resize(size, Image.BOX), dtype=np.float64)
+        g = g[int(round(skip_top * size[1])):].ravel()
+        return g - g.mean()
+
+    a, b = grey(Image.open(io.BytesIO(png))), grey(Image.fromarray(np.asarray(reference)[..., :3]))
+    return float(a @ b / max(np.sqrt((a @ a) * (b @ b)), 1e-12))
 
 
 def wait_rendered(browser: Chromium, min_std: float = 10.0, timeout: float = 30.0) -> tuple[bytes, float]:

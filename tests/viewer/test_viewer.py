@@ -1,10 +1,11 @@
 """The viewer (gsplatloc/viewer, docs/viewer.md) on the session's room map: the scene a
 real viser server holds (splats, frusta and their poses, error lines, failure labels),
-the panel and the live hook through its Python API, then the page in headless Chromium."""
+the panel and the live hook through its Python API, then the page in headless Chromium:
+its first view is the first mapping camera's photo."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
+import time
 
 import numpy as np
 import pytest
@@ -14,9 +15,12 @@ viser = pytest.importorskip("viser", reason="the viewer extra is not installed (
 from gsplatloc.geometry import camera_center, rotmat_to_quat  # noqa: E402
 from gsplatloc.viewer.app import Viewer  # noqa: E402
 from gsplatloc.viewer.records import FAILED_COLOR, GT_COLOR  # noqa: E402
-from gsplatloc.viewer.splats import select_splats  # noqa: E402
+from gsplatloc.viewer.splats import select_splats, size_mask  # noqa: E402
+from headless_chromium import BROWSERS, Chromium, find_chromium, grey_ncc, wait_rendered  # noqa: E402
 
-CHROMIUM = Path("/usr/bin/chromium")
+# the first view against the first mapping image (grey NCC at 64x48): ~0.9 from the first
+# mapping camera, below 0 for an overview of the whole map
+MIN_FIRST_VIEW_NCC = 0.5
 
 
 def same_rotation(wxyz, R_c2w) -> bool:
@@ -57,13 +61,22 @@ def test_splats_served(viewer, room_map):
     gmap = room_map[0]
     handle = viewer.handles["/map/gaussians"]
     expected = select_splats(gmap.opacities.numpy(), gmap.log_scales.numpy(), 300_000)
+    largest = np.exp(gmap.log_scales.numpy()[expected].max(1))
+    expected = expected[largest <= np.percentile(largest, 98.0)]  # the largest 2 % hidden by default
     assert handle.buffer.shape == (len(expected), 8)  # viser's packed splats, one row each
     np.testing.assert_allclose(handle.centers, gmap.means.numpy()[expected], atol=1e-6)
     assert viewer.splats.num_total == len(gmap)
+    viewer.panel.size_slider.value = 100.0  # the GUI's size limit: all
+    assert handle.buffer.shape[0] == len(viewer.splats)
+    viewer.set_max_splat_size(90.0)
+    assert handle.buffer.shape[0] == int(size_mask(viewer.splats.max_scales, 90.0).sum()) < 0.91 * len(viewer.splats)
+    viewer.set_max_splat_size(98.0)
+    assert viewer.panel.size_slider.value == 98.0 and handle.buffer.shape[0] == len(expected)
     # descriptor colouring through the GUI checkbox, and back
     rgb_before = handle.rgbs.copy()
     viewer.panel.feature_box.value = True
-    assert np.abs(handle.rgbs.astype(int) - (viewer.splats.feature_rgbs * 255).round().astype(int)).max() <= 1
+    features = viewer.splats.feature_rgbs[viewer.visible_mask()]
+    assert np.abs(handle.rgbs.astype(int) - (features * 255).round().astype(int)).max() <= 1
     assert not np.array_equal(handle.rgbs, rgb_before)
     viewer.set_feature_colors(False)
     assert np.array_equal(handle.rgbs, rgb_before)
@@ -71,7 +84,7 @@ def test_splats_served(viewer, room_map):
 
 def test_level_of_detail(room_map):
     gmap = room_map[0]
-    with Viewer(gmap, port=0, max_splats=500) as v:
+    with Viewer(gmap, port=0, max_splats=500, max_splat_size=100.0) as v:
         h = v.handles["/map/gaussians"]
         assert h.buffer.shape[0] == 500
         op = gmap.opacities.numpy()
@@ -87,7 +100,7 @@ def test_frusta_and_poses(viewer, room_scene, room_run):
     for k, f in zip(mapping, room_scene.mapping):
         np.testing.assert_allclose(h[k].position, f.center, atol=1e-6)
         assert same_rotation(h[k].wxyz, f.R.T)
-        assert h[k].image is not None and max(h[k].image.shape[:2]) == viewer.thumb_side
+        assert h[k].image is None  # thumbnails are off by default
     for f in room_scene.queries:
         q = viewer.queries[f.name]
         gt = h[f"/queries/gt/{q.key}"]
@@ -149,15 +162,44 @@ def test_live_hook(viewer, room_scene):
     assert "live" not in viewer.estimates and not any(k.startswith("/estimates/live/") for k in viewer.handles)
 
 
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="headless Chromium (/usr/bin/chromium, Debian's chromium "
-                                                   "package) is not installed; .ci/run installs it")
-def test_page_renders_in_chromium(viewer, tmp_path):
-    from headless_chromium import Chromium, wait_rendered
+def test_thumbnails(viewer, room_scene):
+    h = viewer.handles
+    names = [k for k in h if k.startswith(("/cameras/mapping/", "/queries/gt/"))]
+    assert len(names) == len(room_scene.mapping) + len(room_scene.queries)
+    viewer.panel.thumb_box.value = True  # the GUI checkbox
+    assert all(h[k].image is not None and max(h[k].image.shape[:2]) == viewer.thumb_side for k in names)
+    viewer.set_thumbnails(False)
+    assert all(h[k].image is None for k in names) and not viewer.panel.thumb_box.value
 
-    with Chromium(1280, 800) as browser:
+
+def test_first_view_is_the_first_mapping_camera(viewer, room_scene, room_map):
+    f = room_scene.mapping[0]
+    view, cam = viewer.first_view, viewer.server.initial_camera
+    np.testing.assert_allclose(cam.position, f.center, atol=1e-6)
+    direction = (cam.look_at - cam.position) / np.linalg.norm(cam.look_at - cam.position)
+    np.testing.assert_allclose(direction, f.R[2], atol=1e-6)  # OpenCV z: forward
+    np.testing.assert_allclose(cam.up, -f.R[1], atol=1e-6)  # OpenCV y: down
+    assert math.isclose(cam.fov, 2 * math.atan2(f.camera.height / 2, f.K[1, 1]), rel_tol=1e-9)
+    assert np.linalg.norm(view.look_at - view.position) > 0.1 * viewer.frame.extent  # orbits the scene, not the eye
+    with Viewer(room_map[0], port=0) as v:  # no scene: the map's centre
+        np.testing.assert_allclose(v.server.initial_camera.look_at, v.frame.center, atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(find_chromium() is None, reason=f"no headless browser on PATH (tried {', '.join(BROWSERS)}; "
+                                                    "Debian: apt-get install chromium)")
+def test_first_view_in_chromium(viewer, room_scene, tmp_path):
+    """The page draws, and its first view looks like the first mapping image."""
+    width, height = 800, 600  # the room's 4:3 aspect: the screenshot frames what the photo frames
+    with Chromium(width, height) as browser:
         browser.goto(viewer.url)
         assert browser.wait_for_text("Gaussians shown", timeout=60), browser.console[-5:]
-        png, std = wait_rendered(browser, min_std=10.0, timeout=60)
-        (tmp_path / "viewer.png").write_bytes(png)
-        assert std >= 10.0, f"the canvas looks blank (grey-level std {std:.1f}); screenshot in {tmp_path}"
         assert len(viewer.server.get_clients()) >= 1
+        viewer.server.gui.main_panel.minimize()  # the panel and the notices off the canvas
+        browser.hide_notifications()
+        png, std = wait_rendered(browser, min_std=10.0, timeout=60)
+        assert std >= 10.0, f"the canvas looks blank (grey-level std {std:.1f}); screenshot in {tmp_path}"
+        time.sleep(1.0)  # the splats' depth sort settles
+        png = browser.screenshot(tmp_path / "first_view.png")
+    ncc = grey_ncc(png, room_scene.mapping[0].load_image())
+    assert ncc >= MIN_FIRST_VIEW_NCC, f"first view vs first mapping image: NCC {ncc:.3f}; screenshot in {tmp_path}"

@@ -9,7 +9,8 @@ import pytest
 
 from gsplatloc.errors import GsplatlocError
 from gsplatloc.viewer.poses import error_color, read_poses_file, read_unlocalized, split_poses_arg, unlocalized_path
-from gsplatloc.viewer.splats import covariances, feature_pca_rgb, select_splats
+from gsplatloc.viewer.camera import frame_view, look_distance, overview, scene_frame
+from gsplatloc.viewer.splats import covariances, cut_mask, feature_pca_rgb, select_splats, size_mask
 
 
 def test_select_splats_budget_and_opacity_floor():
@@ -17,6 +18,35 @@ def test_select_splats_budget_and_opacity_floor():
     ls = np.log(np.array([[1, 1, 1], [1, 1, 1], [1, 1, 1], [3, 3, 3], [0.1, 0.1, 0.1]], float))
     assert select_splats(op, ls, None).tolist() == [1, 2, 3, 4]  # the 0.001 one never
     assert select_splats(op, ls, 2).tolist() == [2, 3]  # opacity x area: 0.9 x 1, 0.2 x 9
+
+
+def test_size_and_cut_masks():
+    s = np.arange(1, 101, dtype=float)
+    assert size_mask(s, 100.0).all() and size_mask(s, 98.0).sum() == 98
+    assert cut_mask(s, 1.0).all() and not cut_mask(s, 0.5)[-1] and cut_mask(s, 0.5)[0]
+
+
+def test_first_view_of_a_frame():
+    """An OpenCV world-to-camera pose (x right, y down, z forward) as viser's view."""
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("xyz", [100, 10, -30], degrees=True).as_matrix()
+    C = np.array([1.0, 2.0, 0.5])
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    frame = SimpleNamespace(R=R, t=-R @ C, K=K, camera=SimpleNamespace(width=640, height=480), center=C)
+    pts = C + np.array([[0, 0, 2.0], [0.1, 0, 3.0], [0, 0, -5.0]]) @ R  # depths 2 and 3 in front, one behind
+    v = frame_view(frame, pts, fallback_distance=9.0)
+    np.testing.assert_allclose(v.position, C)
+    np.testing.assert_allclose(v.look_at, C + 2.5 * R[2])  # the median depth in front, along z
+    np.testing.assert_allclose(v.up, -R[1])
+    assert np.isclose(v.fov, 2 * np.arctan(240 / 500))
+    assert look_distance(R, -R @ C, pts[2:], 9.0) == 9.0  # nothing in front
+    sf = scene_frame(np.random.default_rng(0).normal(size=(100, 3)), [frame])
+    np.testing.assert_allclose(sf.up, -R[1])
+    o = overview(sf)
+    assert np.allclose(o.look_at, sf.center) and (o.position - sf.center) @ sf.up > 0  # from above
 
 
 def test_covariances_match_rotation_and_scales():
