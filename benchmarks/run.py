@@ -229,6 +229,7 @@ def main(argv=None) -> int:
     if not args.scenes and not args.room:
         ap.error("give at least one SCENE or --room")
     out = args.out
+    out.mkdir(parents=True, exist_ok=True)
     args.work = args.work or out / "work"
     args.work.mkdir(parents=True, exist_ok=True)
     (args.work / ".gitignore").write_text("*\n")  # maps are large: results only in git
