@@ -168,20 +168,39 @@ def mapping_table(records: list[dict]) -> list[str]:
     return _table(["scene", "iterations", "build", "Gaussians", "landmarks", "map.ply", "query-view PSNR"], rows)
 
 
+def _folders(records: list[dict]) -> list[tuple[str, str]]:
+    """(path, placeholder) pairs that make the recorded commands machine-independent: the
+    runner's work folder as WORK, the folders holding the scenes as DATA."""
+    work = {str(Path(r["map"]).parent.parent) for r in records if r.get("map")}
+    data = {str(Path(r["scene_path"]).parent) for r in records if r.get("scene_path")}
+    data = {d for d in data if not any(d == w or d.startswith(w + "/") for w in work)}
+    pairs = [(w, "WORK") for w in work] + [(d, "DATA") for d in data]
+    return sorted(pairs, key=lambda p: -len(p[0]))
+
+
+def _anonymize(text: str, folders: list[tuple[str, str]]) -> str:
+    for path, name in folders:
+        text = text.replace(path, name)
+    return text
+
+
 def _provenance(records: list[dict], baselines: list[dict]) -> list[str]:
+    folders = _folders(records)
     machines, runners = [], []
     for r in records:
         line = _machine_line(r["machine"])
         if line not in machines:
             machines.append(line)
-        if r.get("runner") and r["runner"] not in runners:
-            runners.append(r["runner"])
+        runner = _anonymize(r.get("runner") or "", folders)
+        if runner and runner not in runners:
+            runners.append(runner)
     lines = ["**Machine**: " + "; ".join(machines) + ".", "",
              "**Command**: " + "; ".join(f"`.venv/bin/python {c}`" for c in runners) + ", then "
-             "`.venv/bin/python benchmarks/summarize.py RESULTS/*.json --out docs/benchmarks.md`. Per scene:", ""]
+             "`.venv/bin/python benchmarks/summarize.py RESULTS/*.json --out docs/benchmarks.md` (DATA: the folder "
+             "holding the scenes; WORK: the runner's work folder). Per scene:", ""]
     for r in records:
-        lines.append(f"* {r['scene']} ({r.get('date', '')}): `{r['commands'].get('build', '')}`, then "
-                     f"`{r['commands'].get('evaluate', '')}`")
+        build, evaluate = (_anonymize(r["commands"].get(k, ""), folders) for k in ("build", "evaluate"))
+        lines.append(f"* {r['scene']} ({r.get('date', '')}): `{build}`, then `{evaluate}`")
     for b in baselines:
         extra = "; ".join(x for x in (b.get("machine", ""), f"`{b['command']}`" if b.get("command") else "") if x)
         lines.append(f"* baseline {b['name']}" + (f": {extra}" if extra else ""))
