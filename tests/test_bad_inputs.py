@@ -205,11 +205,14 @@ def test_hopeless_queries_are_not_localized(query, room_localizer, kind):
     else:  # another place's half above a grey fill (what a cut upload decoded leniently looks like)
         img = np.full_like(upright, 128)
         img[: H // 3] = rng.integers(0, 255, (H // 3, W, 3), dtype=np.uint8)
-    try:
+    if kind == "tiny":  # too small for the feature extractor: may be refused outright, in one line
+        try:
+            r = room_localizer.localize(img, K, variant="base")
+        except GsplatlocError as e:
+            assert "\n" not in str(e) and "too small" in str(e), str(e)
+            return
+    else:  # a full-size image is never refused: it is reported as not localized
         r = room_localizer.localize(img, K, variant="base")
-    except GsplatlocError as e:  # a tiny image may be refused outright: one line
-        assert "\n" not in str(e)
-        return
     assert not r.localized and r.reason and r.R is None
 
 

@@ -154,7 +154,8 @@ def test_c2w_w2c_and_viewmat():
     M = viewmat(R, t)
     np.testing.assert_allclose(M @ c2w, np.eye(4), atol=1e-14)
     R34, t34 = c2w_to_w2c(c2w[:3])  # 3x4 accepted
-    np.testing.assert_array_equal(R34, R) and np.testing.assert_array_equal(t34, t)
+    np.testing.assert_array_equal(R34, R)
+    np.testing.assert_array_equal(t34, t)
     X = np.array([0.5, -0.2, 4.0])
     np.testing.assert_allclose(M[:3, :3] @ X + M[:3, 3], R @ X + t)
 
