@@ -20,6 +20,7 @@ from gsplatloc.render import RenderOutput, eval_sh, rasterize
 
 composite_mod = importlib.import_module("gsplatloc.render.composite")
 rasterize_mod = importlib.import_module("gsplatloc.render.rasterize")  # not the function
+compiled_mod = importlib.import_module("gsplatloc.compiled")  # the extension's loader
 
 TILE = 16
 
@@ -449,11 +450,26 @@ def test_means2d_grad_is_populated():
     assert not g[~out.visible].any()
 
 
-def test_backend_dispatch():
+def test_backend_dispatch(monkeypatch):
+    """"auto" on CPU tensors renders with the compiled backend when it builds (the autouse
+    fixture's forcing of torch is undone here), as the PyTorch backend does (the float64
+    parity tolerance of tests/test_render_cpp.py); without it, with the PyTorch backend."""
+    monkeypatch.setattr(rasterize_mod, "cpp_status", compiled_mod.cpp_status)
+    monkeypatch.delenv(rasterize_mod.BACKEND_ENV, raising=False)
+    calls = []
+    composite_cpp = rasterize_mod.composite_cpp
+    monkeypatch.setattr(rasterize_mod, "composite_cpp", lambda *a, **k: calls.append(1) or composite_cpp(*a, **k))
     scene = make_scene(30, 20, 20, seed=12)
-    a = _render(scene, backend="auto")
     b = _render(scene, backend="torch")
-    assert torch.equal(a.rgb, b.rgb)
+    assert not calls
+    a = _render(scene, backend="auto")
+    if compiled_mod.cpp_status()[0]:
+        assert rasterize_mod.resolve_backend("auto", "cpu") == "cpp" and calls
+        for key in ("rgb", "depth", "alpha", "features"):
+            assert _maxdiff(getattr(a, key), getattr(b, key)) <= 1e-10, key
+    else:
+        assert rasterize_mod.resolve_backend("auto", "cpu") == "torch" and not calls
+        assert torch.equal(a.rgb, b.rgb)
     with pytest.raises(NotImplementedError, match="CUDA.*gsplat"):
         _render(scene, backend="gsplat")
     with pytest.raises(ValueError):

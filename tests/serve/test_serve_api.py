@@ -31,12 +31,14 @@ def test_localize_returns_the_true_pose(client, good_queries):
 
 def test_jpeg_and_variants(client, good_queries):
     f = good_queries[1]
-    for variant, tol in (("coarse", 0.15), ("fine", 0.03)):
+    # rotation limits: 0.6 deg per 3 cm of the translation limit, as Base above
+    for variant, tol, tol_deg in (("coarse", 0.15, 3.0), ("fine", 0.03, 0.6)):
         files, data = form(f, fmt="JPEG", variant=variant)
         files["image"] = ("q.jpg", encode(f.load_image(), "JPEG", quality=95), "image/jpeg")
         body = client.post("/v1/localize", files=files, data=data).json()
         assert body["localized"] and body["variant"] == variant, body
-        assert response_errors(body, f.R, f.t)[0] < tol
+        dt, dr = response_errors(body, f.R, f.t)
+        assert dt < tol and dr < tol_deg, (variant, dt, dr)
 
 
 def test_prior_is_refined(client, good_queries):

@@ -58,7 +58,8 @@ def test_serve_command_runs_a_real_server(room_map, good_queries):
         files, data = form(f)
         body = httpx.post(url + "/v1/localize", files=files, data=data, timeout=60).json()
         assert body["localized"] and body["variant"] == "coarse" and body["map"] == room_map[1].name
-        assert response_errors(body, f.R, f.t)[0] < 0.2
+        dt, dr = response_errors(body, f.R, f.t)
+        assert dt < 0.2 and dr < 4.0, (dt, dr)  # rotation: 0.6 deg per 3 cm, as Base in test_serve_api.py
     finally:
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)

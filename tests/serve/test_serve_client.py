@@ -21,10 +21,13 @@ def test_client_localizes_paths_and_arrays(server, good_queries, tmp_path):
                           (encode(img), f"{f.camera.fx},{f.camera.fy},{f.camera.cx},{f.camera.cy}")):
             r = c.localize(source, K, request_id="client-1")
             assert r["localized"] and r["id"] == "client-1", r
-            assert response_errors(r, f.R, f.t)[0] < 0.03
+            dt, dr = response_errors(r, f.R, f.t)
+            assert dt < 0.03 and dr < 0.6, (dt, dr)
         R, t = Client.pose(r)
         r2 = c.localize(img, f.camera.K, variant="base", prior=(R, t))
-        assert r2["localized"] and response_errors(r2, f.R, f.t)[0] < 0.03
+        assert r2["localized"], r2
+        dt, dr = response_errors(r2, f.R, f.t)
+        assert dt < 0.03 and dr < 0.6, (dt, dr)  # as Base in test_serve_api.py: 0.6 deg per 3 cm
 
 
 def test_client_raises_service_errors(server, good_queries):

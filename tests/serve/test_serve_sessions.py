@@ -8,7 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from serve_helpers import form, response_errors, session_walk
+from gsplatloc.geometry import quat_to_rotmat
+from serve_helpers import form, pose_error, response_errors, session_walk
 
 
 @pytest.fixture(scope="module")
@@ -28,15 +29,33 @@ def _post(client, img, K, **fields):
     return r.json()
 
 
-def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, walk):
+def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, walk, room_localizer, monkeypatch):
     frames, K, jump = walk
-    modes, errs = [], []
+    priors = []  # the prior poses the server tracks from, in order
+    localize = room_localizer.localize
+
+    def spy(*a, **kw):
+        if kw.get("prior") is not None:
+            priors.append(kw["prior"])
+        return localize(*a, **kw)
+
+    monkeypatch.setattr(room_localizer, "localize", spy)
+    modes, errs, poses = [], [], []
     for img, R, t in frames[:6]:
         body = _post(client, img, K, session="walk-1")
         assert body["localized"], body
         modes.append(body["session"]["mode"])
         errs.append(response_errors(body, R, t))
+        poses.append((quat_to_rotmat(np.array(body["qvec"])), np.array(body["tvec"])))
+    monkeypatch.undo()
     assert modes == ["relocalized"] + ["tracked"] * 5, modes
+    assert len(priors) == 5
+    # constant velocity: each prior is one more step of the motion between the last two
+    # answers (as far and as turned from the last answer as it was from the one before)
+    for k in range(2, 6):
+        step = pose_error(*poses[k - 1], *poses[k - 2])
+        ahead = pose_error(*priors[k - 1], *poses[k - 1])
+        assert step[0] > 0.005 and abs(ahead[0] - step[0]) < 1e-4 and abs(ahead[1] - step[1]) < 1e-2, (k, step, ahead)
     # over six builds of the map (benchmarks/trained_map_margins.py, seeds 0-5): the median
     # frame 0.5-1.6 cm / 0.07-0.26 deg, the worst frame 0.7-3.1 cm on five builds and 6.9 cm
     # / 1.45 deg on one (the first tracked frame, from a relocalization 2.6 cm off; the
@@ -59,12 +78,16 @@ def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, wal
     s = body["session"]
     assert s["mode"] == "relocalized" and "tracking failed" in s["relocalize_reason"], s
     assert s["track_ncc"] is None or s["track_ncc"] < s["track_threshold"]
-    assert body["localized"] and response_errors(body, R, t)[0] < 0.03
+    assert body["localized"], body
+    dt, dr = response_errors(body, R, t)
+    assert dt < 0.03 and dr < 0.6, (dt, dr)  # rotation: 0.6 deg per 3 cm, as Base in test_serve_api.py
     assert s["frame"] == 7 and s["tracked_frames"] == 5 and s["relocalized_frames"] == 2
     # the history restarted at the jump: the next frame near it is tracked again (1.6-2.7 cm
     # over the six builds)
     body = _post(client, img, K, session="walk-1")
-    assert body["session"]["mode"] == "tracked" and response_errors(body, R, t)[0] < 0.04
+    assert body["session"]["mode"] == "tracked", body["session"]
+    dt, dr = response_errors(body, R, t)
+    assert dt < 0.04 and dr < 0.8, (dt, dr)
     text = client.get("/metrics").text
     assert 'gsplatloc_session_frames_total{mode="tracked"}' in text
 

@@ -6,8 +6,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 
+from gsplatloc.data.readers import colmap as colmap_reader
 from gsplatloc.errors import SceneError
 from gsplatloc.geometry import look_at, project, rotation_angle_deg
 from gsplatloc.data.scene import Camera
@@ -46,7 +48,6 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 
 def test_canonical_scene_is_valid(tiny_scene: Path):
-    pycolmap = pytest.importorskip("pycolmap")
     rec = pycolmap.Reconstruction(str(tiny_scene / "sparse" / "0"))
     assert rec.num_images() == 16
     assert rec.num_points3D() > 1000
@@ -73,7 +74,6 @@ def test_canonical_scene_is_valid(tiny_scene: Path):
 def test_written_scene_matches_memory(tiny_scene: Path):
     """PNG is lossless, depth PNG is the rounded millimetre camera Z, poses round-trip."""
     g = generate(0, **TINY)
-    pycolmap = pytest.importorskip("pycolmap")
     rec = pycolmap.Reconstruction(str(tiny_scene / "sparse" / "0"))
     by_name = {img.name: img for img in rec.images.values()}
     for f in g.mapping + g.queries:
@@ -89,8 +89,9 @@ def test_written_scene_matches_memory(tiny_scene: Path):
 
 
 def test_loads_through_scene_reader(tiny_scene: Path):
-    colmap = pytest.importorskip("gsplatloc.data.readers.colmap")  # noqa: F841 (a sibling module)
     from gsplatloc.data import load_scene
+
+    assert colmap_reader.detect(tiny_scene)  # the written scene is a COLMAP scene
 
     scene = load_scene(tiny_scene)
     assert len(scene.mapping) == 12 and len(scene.queries) == 4

@@ -49,15 +49,36 @@ def test_literal_error_lists_the_choices():
         ServeConfig(variant="full")
 
 
-def test_valid_configs_construct_and_replace():
+def test_valid_configs_construct_and_replace(monkeypatch):
+    """Valid settings construct and replace re-validates; the "off" values (None) and the
+    other solver then act as documented where the stages read them."""
     import dataclasses
 
+    import torch
+
+    from gsplatloc.localize import Localizer
+    from gsplatloc.localize import warp
+    from gsplatloc.localize.matching import match_descriptors
+
     cfg = TrainConfig(iterations=10, feature_weight=0.0, device="cpu")
-    assert dataclasses.replace(cfg, iterations=20).iterations == 20
+    assert dataclasses.replace(cfg, iterations=20) == TrainConfig(iterations=20, feature_weight=0.0, device="cpu")
     with pytest.raises(ConfigError):
         dataclasses.replace(cfg, iterations=-1)  # replace re-validates
-    assert LocalizerConfig(ratio=None, verify_ncc=None, max_side=None).ratio is None
-    assert WarpConfig(solver="adam").solver == "adam"
+    off = LocalizerConfig(ratio=None, verify_ncc=None, max_side=None)
+    # ratio None: no Lowe test, so a keypoint between two equally similar targets keeps its match
+    desc = torch.nn.functional.normalize(torch.tensor([[1.0, 0.0], [1.0, 1.0]]), dim=-1)
+    targets = torch.nn.functional.normalize(torch.tensor([[1.0, 0.05], [1.0, -0.05], [0.0, 1.0]]), dim=-1)
+    assert match_descriptors(desc, targets, ratio=off.ratio).query_idx.tolist() == [0, 1]
+    assert match_descriptors(desc, targets, ratio=LocalizerConfig().ratio).query_idx.tolist() == [1]
+    # max_side None: the query keeps its size (a max_side below it resizes it)
+    img, K = np.zeros((96, 128, 3), np.uint8), np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
+    img2, K2, s = Localizer._prepare(img, K, off.max_side)
+    assert img2.shape == img.shape and s == 1.0 and np.array_equal(K2, K)
+    assert Localizer._prepare(img, K, 64)[0].shape == (48, 64, 3)
+    # solver "adam": the refinement runs the Adam solver
+    monkeypatch.setattr(warp, "refine_adam", lambda *a: "adam")
+    monkeypatch.setattr(warp, "refine_gauss_newton", lambda *a: "gn")
+    assert warp.refine(*[None] * 7, cfg=WarpConfig(solver="adam")) == "adam"
 
 
 def test_device_names():
