@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 TORCH_SPEC ?= torch==2.13.0
 DEMO_OUT ?= demo_out
 
-.PHONY: test demo install clean
+.PHONY: test test-fast compiled demo install clean
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,9 +17,17 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
-test: $(VENV)/.installed
+# builds (or loads) the compiled CPU kernels once, before the tests; without a compiler
+# it warns and the PyTorch backend serves
+compiled: $(VENV)/.installed
+	$(PY) -c "from gsplatloc.compiled import cpp_status; print('compiled CPU kernels:', cpp_status()[1])"
+
+test: compiled
 	$(VENV)/bin/ruff check gsplatloc tests benchmarks
 	$(PY) -m pytest -q
+
+test-fast: compiled
+	$(PY) -m pytest -q -m "not slow"
 
 demo: $(VENV)/.installed
 	$(VENV)/bin/gsplatloc demo --out $(DEMO_OUT)
