@@ -21,7 +21,7 @@ class ServeConfig:
     session_ttl_s: float = 60.0  # a session not seen for this long is forgotten
     max_sessions: int = 1000  # the least recently seen session is dropped beyond this
     track_ncc: Optional[float] = None  # a tracked pose is kept if its verification NCC >= this (None: the localizer's verify_ncc, else 0.5)
-    torch_threads: Optional[int] = None  # torch.set_num_threads in the worker; None: os.cpu_count(); 0: leave as is
+    torch_threads: Optional[int] = None  # torch.set_num_threads in the worker; None: the CPUs this process may use (affinity, cgroup quota); 0: leave as is
     warmup: bool = True  # one tiny localization at start-up (compiles / loads kernels before the first request)
     map_name: Optional[str] = None  # the name responses report; None: the map folder's name, else map.json's scene
 

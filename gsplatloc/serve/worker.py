@@ -12,7 +12,6 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import math
-import os
 import queue
 import threading
 import time
@@ -21,6 +20,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..util.device import usable_cpus
 from .tracking import SessionStore, localize_frame
 
 log = logging.getLogger("gsplatloc.serve")
@@ -110,7 +110,7 @@ class LocalizerWorker:
         try:
             import torch
 
-            n = (os.cpu_count() or 1) if self.torch_threads is None else self.torch_threads
+            n = usable_cpus() if self.torch_threads is None else self.torch_threads
             if n:
                 torch.set_num_threads(n)
             if self.warmup:

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +39,7 @@ import numpy as np
 from ..errors import SceneError
 from ..geometry import look_at, rotation_from_axis_angle
 from ..data.scene import Camera, Frame
+from ..util.device import usable_cpus
 
 from .room import Room, make_room, render_view
 from .textures import TEXTURES
@@ -121,7 +121,7 @@ class SyntheticConfig:
     point_stride: int = 4  # pixel stride of the depth back-projection for points3D
     voxel: float = 0.06  # metres, voxel-downsampling of points3D (~27k points at the defaults)
     edge_samples: int = 3  # sub-pixel rays per side on face-boundary pixels
-    workers: int = min(2, os.cpu_count() or 1)  # render threads (output does not depend on it)
+    workers: int = min(2, usable_cpus())  # render threads (output does not depend on it)
 
     def __post_init__(self) -> None:
         self.validate()

@@ -130,3 +130,30 @@ def test_check_writable(tmp_path):
     assert "\n" not in str(e.value)
     with pytest.raises(GsplatlocError, match="is a folder"):
         check_writable(tmp_path)
+
+
+def test_usable_cpus_follows_affinity_and_cgroup_quota(tmp_path, monkeypatch):
+    """The worker's thread count: the affinity mask, capped by a cgroup CPU quota
+    (v2 cpu.max, v1 cfs files, rounded up); no quota leaves the mask."""
+    import os
+
+    from gsplatloc.util.device import usable_cpus
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(16)))
+    assert usable_cpus(str(tmp_path / "none")) == 16
+    v2 = tmp_path / "v2"
+    v2.mkdir()
+    (v2 / "cpu.max").write_text("150000 100000\n")
+    assert usable_cpus(str(v2)) == 2
+    (v2 / "cpu.max").write_text("max 100000\n")
+    assert usable_cpus(str(v2)) == 16
+    v1 = tmp_path / "v1" / "cpu"
+    v1.mkdir(parents=True)
+    (v1 / "cpu.cfs_quota_us").write_text("300000\n")
+    (v1 / "cpu.cfs_period_us").write_text("100000\n")
+    assert usable_cpus(str(tmp_path / "v1")) == 3
+    (v1 / "cpu.cfs_quota_us").write_text("-1\n")
+    assert usable_cpus(str(tmp_path / "v1")) == 16
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    (v2 / "cpu.max").write_text("800000 100000\n")
+    assert usable_cpus(str(v2)) == 2
