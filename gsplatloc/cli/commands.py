@@ -17,8 +17,7 @@ def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
     if getattr(args, "iterations", None):
         overrides["iterations"] = args.iterations
     if getattr(args, "max_side", None):
-        overrides["feature_side"] = args.max_side
-        overrides["render_side"] = min(cfg.render_side, args.max_side)
+        cfg = cfg.with_max_side(args.max_side)
     if getattr(args, "render_side", None):
         overrides["render_side"] = args.render_side
     # flags named as their TrainConfig field; None = not given (0 and False are values)

@@ -108,7 +108,7 @@ def _demo_config(device: str, iterations: Optional[int], max_side: Optional[int]
     if iterations:
         cfg = dataclasses.replace(cfg, iterations=iterations)
     if max_side:
-        cfg = dataclasses.replace(cfg, feature_side=max_side, render_side=min(cfg.render_side, max_side))
+        cfg = cfg.with_max_side(max_side)
     return dataclasses.replace(cfg, seed=seed)
 
 

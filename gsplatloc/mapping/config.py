@@ -81,6 +81,10 @@ class TrainConfig:
         dens = self.densify or DensifyConfig.for_iterations(self.iterations, self.max_gaussians)
         return dataclasses.replace(self, densify=dens, device=resolve_device(self.device))
 
+    def with_max_side(self, px: int) -> "TrainConfig":
+        """``--max-side PX``: XFeat targets (and so the queries) at PX, renders at most PX."""
+        return dataclasses.replace(self, feature_side=px, render_side=min(self.render_side, px))
+
     def to_dict(self) -> dict:
         return asdict(self)
 
