@@ -13,7 +13,7 @@ import time
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Optional, Union
+from typing import Annotated, Callable, Optional, Union
 
 import anyio
 import numpy as np
@@ -131,10 +131,10 @@ class _Refused(Exception):
 class _Service:
     """One app's state and the steps of a request that its routes share."""
 
-    def __init__(self, loc, path: Optional[Path], config: ServeConfig):
+    def __init__(self, loc, path: Optional[Path], config: ServeConfig, clock: Callable[[], float] = time.monotonic):
         self.loc, self.config = loc, config
         self.info = map_info(loc, path, config)
-        self.sessions = SessionStore(config.session_ttl_s, config.max_sessions)
+        self.sessions = SessionStore(config.session_ttl_s, config.max_sessions, clock=clock)
         self.worker = LocalizerWorker(loc, config.max_queue, self.sessions, config.track_ncc, config.torch_threads,
                                       config.warmup)
         self.metrics = Metrics(lambda: self.worker.depth, lambda: len(self.sessions),
@@ -286,14 +286,16 @@ class _Service:
 
 
 # ---------------------------------------------------------------------- the app
-def create_app(localizer_or_map: Union[object, str, Path], config: Optional[ServeConfig] = None) -> FastAPI:
+def create_app(localizer_or_map: Union[object, str, Path], config: Optional[ServeConfig] = None,
+               clock: Callable[[], float] = time.monotonic) -> FastAPI:
     """The ASGI app over one localizer. ``localizer_or_map``: a :class:`Localizer`, a
     :class:`GaussianMap` or a map folder (loaded now, with XFeat). The worker thread starts
     with the app (lifespan) and stops with it; run it with uvicorn (:func:`run_server`,
-    :class:`ServerThread`)."""
+    :class:`ServerThread`). ``clock``: seconds, what session lifetimes (``session_ttl_s``)
+    are measured on."""
     config = config or ServeConfig()
     loc, path = _load(localizer_or_map, config)
-    svc = _Service(loc, path, config)
+    svc = _Service(loc, path, config, clock)
     app = FastAPI(title="gsplatloc", summary="Visual localization against a 3D Gaussian Splatting map",
                   description="POST an image and its intrinsics to /v1/localize; see docs/service.md.",
                   version=_version(), lifespan=_lifespan(svc))

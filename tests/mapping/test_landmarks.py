@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from gsplatloc.errors import GsplatlocError, MapError
 from gsplatloc.evaluation.metrics import pose_error
@@ -62,6 +63,52 @@ def test_merging_removes_duplicates(room_map, room_scene, monkeypatch):
     monkeypatch.setattr(landmarks_module, "MERGE_PX", 1e-6)
     unmerged = build_landmarks(gm, frames, ext, 256, progress=False)
     assert len(unmerged) > len(merged) > 0
+    # the same verified landmarks went in; merging pools their supporting views (none
+    # lost, some landmarks now seen from more views) and a merged landmark is triangulated
+    # only when all its members were
+    assert merged.meta["verified"] == unmerged.meta["verified"]
+    assert int(merged.support.sum()) == int(unmerged.support.sum())
+    assert int(merged.support.max()) > int(unmerged.support.max())
+    assert 0 < int(merged.triangulated.sum()) <= int(unmerged.triangulated.sum())
+    # every merged landmark is the mean of unmerged ones of its voxel: one lies within
+    # the voxel's diagonal of it
+    centres = torch.tensor(np.stack([f.center for f in frames]), dtype=unmerged.xyz.dtype)
+    depth = float(torch.cdist(unmerged.xyz, centres).min(1).values.median())
+    voxel = 2.0 * depth / float(frames[0].with_max_side(256).camera.K[0, 0])  # MERGE_PX px
+    near = torch.cdist(merged.xyz, unmerged.xyz).min(1).values
+    assert float(near.max()) <= 1.05 * 3 ** 0.5 * voxel, (float(near.max()), voxel)
+
+
+def _merge_views() -> list:
+    """One camera at the origin looking down +z, f = 100 px (what _merge reads of a view)."""
+    z = torch.zeros(1)
+    return [landmarks_module._View(K=torch.tensor([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]]), R=torch.eye(3),
+                                   t=torch.zeros(3), width=100, height=100, depth=z, dense=z, center=torch.zeros(3),
+                                   kp_uv=torch.zeros(0, 2), kp_desc=torch.zeros(0, 64))]
+
+
+def test_merge_fuses_a_voxels_agreeing_landmarks():
+    """_merge on known landmarks: three in one voxel with agreeing descriptors become one
+    at their mean position, with the normalised mean descriptor, the sum of their support
+    and triangulated only if all three were; a fourth in that voxel with another
+    descriptor and a fifth with the same descriptor in another voxel stay as they are."""
+    e = torch.eye(64)
+    d = [e[0], F.normalize(e[0] + 0.2 * e[1], dim=0), F.normalize(e[0] + 0.2 * e[2], dim=0), e[5], e[0]]
+    xyz = torch.tensor([[1.000, 1.000, 1.500], [1.004, 1.002, 1.503], [0.998, 1.003, 1.497],
+                        [1.002, 0.999, 1.501], [1.300, 1.000, 1.500]])
+    support = torch.tensor([3, 2, 1, 2, 1])
+    tri = torch.tensor([True, True, False, True, False])
+    views = _merge_views()
+    # the voxel (MERGE_PX px at the median distance) holds the first four, not the fifth
+    size = landmarks_module.MERGE_PX * float(xyz.norm(dim=1).median()) / 100.0
+    cells = torch.floor(xyz / size).long()
+    assert (cells[:4] == cells[0]).all() and not (cells[4] == cells[0]).all()
+    m_xyz, m_desc, m_sup, m_tri = landmarks_module._merge(xyz, torch.stack(d), support, tri, views)
+    assert len(m_xyz) == 3
+    assert torch.allclose(m_xyz[0], xyz[:3].mean(0), atol=1e-6)
+    assert torch.allclose(m_desc[0], F.normalize(d[0] + d[1] + d[2], dim=0), atol=1e-6)
+    assert m_sup.tolist() == [6, 2, 1] and m_tri.tolist() == [False, True, False]
+    assert torch.equal(m_xyz[1:], xyz[3:]) and torch.allclose(m_desc[1:], torch.stack(d[3:]))
 
 
 def test_save_load_and_map_round_trip(room_map, landmarks, tmp_path):

@@ -64,6 +64,20 @@ def test_feature_init_sampled_is_closer_than_zero(room_scene):
     seen = gm.features.norm(dim=1) > 0
     assert seen.float().mean() > 0.5  # most points are seen by some view
     assert torch.allclose(gm.features[seen].norm(dim=1), torch.ones(()), atol=1e-4)
+    # rendered at a few mapping views, the sampled descriptors are closer to those views'
+    # XFeat maps than zero descriptors (cosine 0) and than the same descriptors shuffled
+    # over the Gaussians (right vectors, wrong points)
+    few = views[::6]
+
+    def rendered_cosine(features: torch.Tensor) -> float:
+        m = GaussianMap(**{**gm.tensors(), "features": features}, meta=dict(gm.meta))
+        return evaluate_views(Trainer(m, few, cfg, scene_extent(room_scene.mapping)), few)["feature_cosine"]
+
+    shuffled = gm.features[torch.randperm(len(gm), generator=torch.Generator().manual_seed(0))]
+    sampled, zero = rendered_cosine(gm.features.clone()), rendered_cosine(torch.zeros_like(gm.features))
+    other = rendered_cosine(shuffled)
+    assert zero == pytest.approx(0.0, abs=1e-6)
+    assert sampled > 0.5 and sampled > other + 0.2, (sampled, zero, other)
 
 
 @pytest.fixture()

@@ -1,10 +1,9 @@
-"""Helpers of the service tests: encoded uploads, pose errors of a response, a slowed localizer."""
+"""Helpers of the service tests: encoded uploads, pose errors of a response, a held localizer."""
 from __future__ import annotations
 
 import io
 import struct
 import threading
-import time
 import zlib
 
 import numpy as np
@@ -53,10 +52,13 @@ PER_LOOP = 186
 
 def base_localized_queries(localizer, scene, max_m: float = 0.03) -> list:
     """The scene's query frames that ``localizer`` itself (no server) localizes with Base
-    within ``max_m`` scene units."""
+    within ``max_m`` scene units (``localizer``: a Localizer or a helpers.LocalizeCache)."""
+    from helpers import LocalizeCache
+
     good = []
     for f in scene.queries:
-        res = localizer.localize(f.load_image(), f.camera.K, variant="base")
+        res = localizer(f, "base") if isinstance(localizer, LocalizeCache) else \
+            localizer.localize(f.load_image(), f.camera.K, variant="base")
         if res.localized and pose_error(res.R, res.t, f.R, f.t)[0] < max_m:
             good.append(f)
     return good
@@ -103,11 +105,11 @@ def png_header_only(width: int, height: int) -> bytes:
 
 
 class SlowLocalizer:
-    """A real localizer whose ``localize`` first waits ``delay`` seconds (and can be held
-    by clearing ``gate``); every other attribute is the wrapped localizer's."""
+    """A real localizer whose ``localize`` can be held by clearing ``gate`` (up to 30 s, a
+    hang guard); every other attribute is the wrapped localizer's."""
 
-    def __init__(self, loc, delay: float = 0.0):
-        self._loc, self.delay = loc, delay
+    def __init__(self, loc):
+        self._loc = loc
         self.gate = threading.Event()
         self.gate.set()
         self.calls = 0
@@ -115,7 +117,6 @@ class SlowLocalizer:
     def localize(self, *a, **kw):
         self.calls += 1
         self.gate.wait(30)
-        time.sleep(self.delay)
         return self._loc.localize(*a, **kw)
 
     def __getattr__(self, name):

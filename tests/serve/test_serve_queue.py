@@ -59,20 +59,24 @@ def test_full_queue_is_503_with_retry_after(room_localizer, good_queries):
 def test_request_over_its_time_limit_is_504(room_localizer, good_queries):
     from gsplatloc.serve import ServeConfig, ServerThread, create_app
 
-    # the first request is held (gate closed) past its time limit; the limit itself is
-    # generous, so that the second, unheld request is not a race against a slow machine
-    # (a Coarse query takes 0.3-0.45 s on a 2-core AVX2 CPU)
+    # the first request is held (gate closed) until it is answered 504, whatever the
+    # machine's speed; the second, unheld one runs under a limit no machine reaches
     slow = SlowLocalizer(room_localizer)
     slow.gate.clear()
-    app = create_app(slow, ServeConfig(warmup=False, request_timeout_s=2.0))
+    config = ServeConfig(warmup=False, request_timeout_s=0.5)
+    app = create_app(slow, config)
     files, data = form(good_queries[0], variant="coarse")
     with ServerThread(app) as srv, httpx.Client(base_url=srv.url, timeout=60.0) as c:
         r = c.post("/v1/localize", files=files, data=data)
-        assert r.status_code == 504 and "timed out" in r.json()["error"], r.text
+        assert r.status_code == 504 and "timed out after 0.5 s" in r.json()["error"], r.text
         slow.gate.set()
-        _wait(lambda: not app.state.worker.busy)  # the abandoned job finishes (its answer is dropped)
+        worker = app.state.worker
+        _wait(lambda: not worker.busy and worker.depth == 0)  # the abandoned job ends (its answer is dropped)
+        config.request_timeout_s = 600.0  # the limit is read per request
         r = c.post("/v1/localize", files=files, data=data)
         assert r.status_code == 200 and r.json()["localized"], r.text
+        text = c.get("/metrics").text
+    assert 'gsplatloc_requests_total{endpoint="/v1/localize",outcome="timeout"} 1.0' in text, text
 
 
 def test_missing_packages_message(monkeypatch):

@@ -3,8 +3,6 @@ tracked (constant-velocity prior + Base + photometric check), a jump loses the t
 relocalizes with Coarse, sessions expire after their TTL and are bounded in number."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -98,17 +96,21 @@ def test_sessions_expire(room_localizer, walk):
     from gsplatloc.serve import ServeConfig, ServerThread, create_app
 
     frames, K, _ = walk
-    app = create_app(room_localizer, ServeConfig(warmup=False, session_ttl_s=0.5))
+    now = [100.0]  # the server's session clock, in seconds, moved by the test
+    app = create_app(room_localizer, ServeConfig(warmup=False, session_ttl_s=60.0), clock=lambda: now[0])
     with ServerThread(app) as srv, httpx.Client(base_url=srv.url, timeout=60.0) as c:
         img = frames[0][0]
         assert _post(c, img, K, session="a", variant="coarse")["session"]["new"]
+        assert "gsplatloc_sessions_active 1.0" in c.get("/metrics").text
+        now[0] += 60.0  # exactly the TTL since "a" was last seen: still alive
         b = _post(c, frames[1][0], K, session="a")
-        assert not b["session"]["new"] and b["session"]["mode"] == "tracked"
-        time.sleep(1.0)  # longer than the TTL
+        assert not b["session"]["new"] and b["session"]["mode"] == "tracked" and b["session"]["frame"] == 2
+        now[0] += 60.5  # longer than the TTL
+        assert "gsplatloc_sessions_active 0.0" in c.get("/metrics").text and app.state.sessions.expired == 1
         b = _post(c, frames[2][0], K, session="a", variant="coarse")
         assert b["session"]["new"] and b["session"]["mode"] == "relocalized" and b["session"]["frame"] == 1
+        assert b["session"]["relocalize_reason"] == "new session"
         assert app.state.sessions.expired == 1
-        assert "gsplatloc_sessions_active " in c.get("/metrics").text
 
 
 def test_session_store_bound_and_ttl():

@@ -195,6 +195,16 @@ def wait_rendered(browser: Chromium, min_std: float = 10.0, timeout: float = 30.
         time.sleep(0.5)
 
 
+def wait_for_screenshot(browser: Chromium, ok, timeout: float = 60.0) -> bytes:
+    """Screenshots until ``ok(png)`` holds or the time (a hang guard) is up; the last one."""
+    t0 = time.time()
+    while True:
+        png = browser.screenshot()
+        if ok(png) or time.time() - t0 > timeout:
+            return png
+        time.sleep(0.25)
+
+
 if __name__ == "__main__":
     import argparse
 

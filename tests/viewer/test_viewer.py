@@ -5,7 +5,6 @@ its first view is the first mapping camera's photo."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -16,7 +15,9 @@ from gsplatloc.geometry import camera_center, rotmat_to_quat  # noqa: E402
 from gsplatloc.viewer.app import Viewer  # noqa: E402
 from gsplatloc.viewer.records import FAILED_COLOR, GT_COLOR  # noqa: E402
 from gsplatloc.viewer.splats import select_splats, size_mask  # noqa: E402
-from headless_chromium import BROWSERS, Chromium, find_chromium, grey_ncc, wait_rendered  # noqa: E402
+from headless_chromium import (  # noqa: E402
+    BROWSERS, Chromium, find_chromium, grey_ncc, wait_for_screenshot, wait_rendered,
+)
 
 # the first view against the first mapping image (grey NCC at 64x48): ~0.9 from the first
 # mapping camera, below 0 for an overview of the whole map
@@ -199,7 +200,9 @@ def test_first_view_in_chromium(viewer, room_scene, tmp_path):
         browser.hide_notifications()
         png, std = wait_rendered(browser, min_std=10.0, timeout=60)
         assert std >= 10.0, f"the canvas looks blank (grey-level std {std:.1f}); screenshot in {tmp_path}"
-        time.sleep(1.0)  # the splats' depth sort settles
-        png = browser.screenshot(tmp_path / "first_view.png")
-    ncc = grey_ncc(png, room_scene.mapping[0].load_image())
+        photo = room_scene.mapping[0].load_image()
+        # until the splats' depth sort has settled (no fixed wait: a slow machine takes longer)
+        png = wait_for_screenshot(browser, lambda p: grey_ncc(p, photo) >= MIN_FIRST_VIEW_NCC)
+        (tmp_path / "first_view.png").write_bytes(png)
+    ncc = grey_ncc(png, photo)
     assert ncc >= MIN_FIRST_VIEW_NCC, f"first view vs first mapping image: NCC {ncc:.3f}; screenshot in {tmp_path}"
