@@ -1,5 +1,7 @@
-"""Map files: exact PLY round trip, standard 3DGS fields, clear errors on bad files."""
+"""Map files: exact PLY round trip, standard 3DGS fields, clear errors on bad files, a
+version-1 map written by the first release's writer."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -7,7 +9,10 @@ import torch
 from plyfile import PlyData
 
 from gsplatloc.errors import MapError
-from gsplatloc.mapping.gaussians import GaussianMap
+from gsplatloc.mapping.gaussians import FORMAT_VERSION, GaussianMap
+
+#: a version-1 map, its queries and the old code's render and poses (make_room_v1.py there)
+ROOM_V1 = Path(__file__).resolve().parents[1] / "data" / "fixtures" / "room_v1"
 
 
 def random_map(n=200, dim=64, deg=3, seed=0):
@@ -148,3 +153,41 @@ def test_map_json_with_pre_1_0_training_fields_loads_and_localizes(room_map, roo
         assert r.localized, kind
         poses[kind] = (r.R, r.t)
     assert np.array_equal(poses["old"][0], poses["new"][0]) and np.array_equal(poses["old"][1], poses["new"][1])
+
+
+def _viewmat(R, t) -> torch.Tensor:
+    """[4,4] world-to-camera from nested lists R [3][3], t [3]."""
+    m = torch.eye(4)
+    m[:3, :3], m[:3, 3] = torch.tensor(R), torch.tensor(t)
+    return m
+
+
+def test_version_1_map_from_the_first_writer_renders_and_localizes():
+    """tests/data/fixtures/room_v1/map was written by ``GaussianMap.save`` of commit 72c7395
+    (72c73958d818, the last commit writing format version 1) through
+    tests/data/fixtures/make_room_v1.py: the test room trained as the tests then did, cut
+    to the 1000 Gaussians seen from query 5 (SH degree 1). The current code reads it as
+    the current version without landmarks, renders the query's view as that commit did,
+    and localizes the query (matching the Gaussians' features) near the truth."""
+    from gsplatloc.data.imageio import read_image
+    from gsplatloc.evaluation.metrics import pose_error
+    from gsplatloc.localize import Localizer
+
+    info = json.loads((ROOM_V1 / "fixture.json").read_text())
+    assert json.loads((ROOM_V1 / "map" / "map.json").read_text())["format_version"] == 1
+    gm = GaussianMap.load(ROOM_V1 / "map")
+    assert len(gm) == 1000 and gm.sh_degree == 1 and gm.landmarks is None
+    assert gm.meta["format_version"] == FORMAT_VERSION and gm.render_side == 256
+
+    r = info["render"]
+    rgb = gm.render(_viewmat(r["R"], r["t"]), torch.tensor(r["K"]), r["width"], r["height"]).rgb
+    ref = torch.from_numpy(read_image(ROOM_V1 / r["image"])).float() / 255.0
+    mse = float(((rgb.clamp(0, 1) - ref) ** 2).mean())
+    assert 10 * np.log10(1.0 / max(mse, 1e-12)) > 40.0, mse  # 8-bit rounding of the same render
+
+    loc = Localizer(gm, device="cpu")
+    for q in info["queries"]:
+        res = loc.localize(read_image(ROOM_V1 / q["image"]), np.array(q["K"]), variant="fine")
+        assert res.localized, (q["image"], res.reason)
+        dt, dr = pose_error(res.R, res.t, np.array(q["R"]), np.array(q["t"]))
+        assert dt < 0.05 and dr < 1.5, (q["image"], dt, dr)  # the first release's: 3.4 cm, 0.6 degrees
