@@ -97,6 +97,60 @@ def test_the_pypi_ninja_builds_whatever_ninja_is_on_path(tmp_path, monkeypatch):
     assert os.environ["PATH"] == before  # not prepended twice
 
 
+def test_each_cpu_target_is_its_own_module(cpu_target):
+    """The targets this CPU runs load side by side in one process, each its own module
+    compiled with that target's SIMD paths (an exported C++ name answers per module)."""
+    ext = compiled.extension()
+    assert compiled.current_target() == cpu_target
+    assert ext.isa() == cpu_target and ext.__name__.startswith(f"gsplatloc_render_cpu_{cpu_target}_")
+    for other in compiled.cpu_targets():
+        with compiled.target(other):
+            assert compiled.extension().isa() == other
+    assert compiled.extension() is ext
+
+
+def test_default_and_environment_cpu_target(monkeypatch):
+    """Default: the best target this CPU runs; GSPLATLOC_CPU_TARGET picks another (read on
+    every use, the builds cached per target)."""
+    monkeypatch.delenv(compiled.TARGET_ENV, raising=False)
+    runs = compiled.cpu_targets()
+    assert compiled.process_target() == (runs[-1] if runs else "native")
+    if not runs:
+        pytest.skip("no named CPU target on this machine")
+    monkeypatch.setenv(compiled.TARGET_ENV, runs[0])
+    assert compiled.process_target() == runs[0]
+    ok, why = compiled.cpp_status()
+    assert ok, why
+    assert compiled.extension().isa() == runs[0]
+
+
+def test_cpu_targets_follow_the_cpu_flags(monkeypatch):
+    """An AVX2 CPU without AVX-512: avx512 is refused by a one-line error (environment
+    variable and target()); not x86-64: no named target, the native build."""
+    from helpers import one_line_error
+
+    monkeypatch.delenv(compiled.TARGET_ENV, raising=False)
+    monkeypatch.setattr(compiled.platform, "machine", lambda: "x86_64")
+    monkeypatch.setattr(compiled, "_cpu_flags", lambda: frozenset(compiled._TARGET_NEEDS["avx2"]))
+    assert compiled.cpu_targets() == ("scalar", "avx2") and compiled.process_target() == "avx2"
+    assert "lacks avx512f, avx512bw" in compiled.target_unavailable("avx512")
+    monkeypatch.setenv(compiled.TARGET_ENV, "avx512")
+    with pytest.raises(ValueError) as e:
+        compiled.cpp_status()
+    one_line_error(e, compiled.TARGET_ENV, "lacks avx512f")
+    with pytest.raises(ValueError, match="lacks avx512f"):
+        with compiled.target("avx512"):
+            pass
+    monkeypatch.setenv(compiled.TARGET_ENV, "avx3")
+    with pytest.raises(ValueError) as e:
+        compiled.process_target()
+    one_line_error(e, "'avx3'", "expected one of")
+    monkeypatch.delenv(compiled.TARGET_ENV)
+    monkeypatch.setattr(compiled.platform, "machine", lambda: "aarch64")
+    assert compiled.cpu_targets() == () and compiled.process_target() == "native"
+    assert "not applicable on aarch64" in compiled.target_unavailable("scalar")
+
+
 @pytest.fixture()
 def built():
     ok, why = compiled.cpp_status()
@@ -154,7 +208,7 @@ def _assert_same_grads(ga, gb, rel):
 @pytest.mark.parametrize("W,H,n,seed,D", [(16, 16, 60, 0, 5), (37, 23, 150, 1, 64),
                                           (70, 45, 400, 3, 3), (100, 33, 900, 5, 64),
                                           (8, 40, 120, 6, 1)])
-def test_matches_torch_and_reference(built, W, H, n, seed, D):
+def test_matches_torch_and_reference(cpu_target, W, H, n, seed, D):
     scene = make_scene(n, W, H, seed=seed, D=D, behind=5)
     a = _render(scene, "torch")
     b = _render(scene, "cpp")
@@ -166,7 +220,7 @@ def test_matches_torch_and_reference(built, W, H, n, seed, D):
 
 
 @pytest.mark.parametrize("D", [64, 7])
-def test_float32_matches_torch(built, D):
+def test_float32_matches_torch(cpu_target, D):
     scene = make_scene(600, 83, 61, seed=7, D=D, behind=3)
     s32 = {k: (v.float() if torch.is_tensor(v) else v) for k, v in scene.items()}
     a = _render(s32, "torch")
@@ -223,7 +277,7 @@ def test_backward_reuses_the_forward_binning(built, monkeypatch):
             calls.append(args)
             return ext.backward(*args)
 
-    monkeypatch.setitem(compiled._state, "ext", Spy())
+    monkeypatch.setitem(compiled._state, compiled.current_target(), (Spy(), "spy"))
     scene = make_scene(700, 75, 41, seed=21, D=64)
     _grads(scene, "cpp")
     assert len(calls) == 1
@@ -295,7 +349,7 @@ def _edge_scenes():
 
 
 @pytest.mark.parametrize("name", ["empty", "behind", "corner", "faint", "degenerate", "flat"])
-def test_edge_cases_match_torch(built, name):
+def test_edge_cases_match_torch(cpu_target, name):
     scene = _edge_scenes()[name]
     a = _render(scene, "torch")
     b = _render(scene, "cpp")
@@ -346,7 +400,7 @@ def test_a_gaussian_stays_out_of_tiles_that_do_not_list_it(built):
 @pytest.mark.parametrize("seed,D,mode,sh_degree", [(0, 64, "full", None), (1, 5, "subset", 3),
                                                    (2, 64, "subset", 1), (3, 4, "none", 0),
                                                    (4, 3, "full", 2)])
-def test_gradients_match_torch(built, seed, D, mode, sh_degree, fused):
+def test_gradients_match_torch(cpu_target, seed, D, mode, sh_degree, fused):
     W, H = 41, 35
     scene = make_scene(300, W, H, seed=30 + seed, D=D, behind=4, sh_degree=sh_degree)
     kw = {"sh_degree": sh_degree}
@@ -421,7 +475,7 @@ def test_gradcheck_compiled_function(built):
                                         atol=1e-6, rtol=1e-5)
 
 
-def test_thread_count_invariance(built):
+def test_thread_count_invariance(cpu_target):
     # outputs and gradients bit for bit the same for any thread count: the backward sums
     # per block and merges in block order (blocks dealt dynamically: 3 threads on this
     # machine's 2 cores deal them unevenly)
@@ -429,7 +483,7 @@ def test_thread_count_invariance(built):
     before = torch.get_num_threads()
     try:
         runs = []
-        for threads in (1, 2, 3):
+        for threads in (1, 2, 3, 4):
             torch.set_num_threads(threads)
             runs.append((_render(scene, "cpp"), _grads(scene, "cpp")))
     finally:
@@ -485,7 +539,7 @@ def _assert_rows_close(a, b, rtol, name):
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
 @pytest.mark.parametrize("sh_degree", [None, 0, 1, 2, 3])
-def test_fused_projection_matches_torch(built, dtype, sh_degree):
+def test_fused_projection_matches_torch(cpu_target, dtype, sh_degree):
     W, H, n = 57, 43, 400
     sc = _hard_projection_scene(n, W, H, dtype, seed=sh_degree or 0)
     colors = sc["colors"][:, 0] if sh_degree is None else sc["colors"]
@@ -628,7 +682,7 @@ def fresh_status(monkeypatch):
 
 
 def test_fallback_when_the_build_fails(fresh_status):
-    def broken(verbose=False):
+    def broken(verbose=False, target=None):
         raise RuntimeError("Error building extension: c++: command not found")
 
     fresh_status.setattr(compiled, "load_extension", broken)

@@ -86,7 +86,7 @@ def test_guided_matches_ratio_and_one_to_one(backend):
 @pytest.mark.skipif(not cpp_status()[0], reason="compiled CPU backend unavailable")
 @pytest.mark.parametrize("radius,n_pts,cands", [(24.0, 45000, 16), (4.0, 45000, 16), (12.0, 3000, 16),
                                                  (30.0, 20000, 3), (7.0, 500, 1), (2000.0, 300, 16)])
-def test_compiled_guided_matching_agrees_with_the_kdtree_reference(radius, n_pts, cands):
+def test_compiled_guided_matching_agrees_with_the_kdtree_reference(cpu_target, radius, n_pts, cands):
     """Random keypoints and points over a 640 x 360 image (some keypoints outside it):
     the compiled grid search takes the same candidates and answers as the cKDTree path."""
     rng = np.random.default_rng(int(radius) + n_pts)
@@ -108,7 +108,29 @@ def test_compiled_guided_matching_agrees_with_the_kdtree_reference(radius, n_pts
 
 
 @pytest.mark.skipif(not cpp_status()[0], reason="compiled CPU backend unavailable")
-def test_compiled_guided_matching_skips_non_finite_pixels():
+def test_compiled_guided_matching_is_the_same_for_any_thread_count(cpu_target):
+    """Each keypoint's search runs alone (no sum across threads): bit for bit the same
+    answers for 1 to 4 threads."""
+    rng = np.random.default_rng(11)
+    kp_uv, pt_uv = rng.uniform(0, 200, (3000, 2)), rng.uniform(0, 200, (8000, 2))
+    kp_desc, pt_desc = _unit(3000, 64, 12), _unit(8000, 64, 13)
+    n = torch.get_num_threads()
+    runs = []
+    try:
+        for threads in (1, 2, 3, 4):
+            torch.set_num_threads(threads)
+            runs.append(guided_matches(kp_uv, kp_desc, pt_uv, pt_desc, 9.0, 16, min_similarity=-1.0,
+                                       backend="cpp"))
+    finally:
+        torch.set_num_threads(n)
+    assert len(runs[0][0]) > 1000
+    for other in runs[1:]:
+        for x, y in zip(runs[0], other):
+            np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.skipif(not cpp_status()[0], reason="compiled CPU backend unavailable")
+def test_compiled_guided_matching_skips_non_finite_pixels(cpu_target):
     rng = np.random.default_rng(7)
     kp_uv = rng.uniform(0, 100, (300, 2))
     pt_uv = rng.uniform(0, 100, (500, 2))
@@ -146,6 +168,24 @@ def _perturbed(f, rng, cm=5.0, deg=1.0):
     return R, -R @ C
 
 
+def _check_warp_gate(d: dict, gated: bool) -> None:
+    """What Fine's warp gate recorded in one result's diagnostics ``d`` is what it decides:
+    ungated (feature matching, fine_warp "on"), no gate ran; gated, the query no sharper
+    than the map's render is warped as by Base, else the warp is skipped below the PSNR
+    limit minus its margin or kept where the aligned render reaches the limit."""
+    from gsplatloc.localize import refine
+
+    if not gated:
+        assert "warp_sharpness_ratio" not in d and "fine_warp_kept" not in d, d.keys()
+    elif d["warp_sharpness_ratio"] <= refine.FINE_WARP_MAX_SHARPNESS:
+        assert "fine_warp_kept" not in d and "warp_psnr_before" not in d and "warp_loss" in d, d.keys()
+    elif d.get("fine_warp_skipped"):
+        assert d["fine_warp_kept"] is False and "warp_loss" not in d
+        assert d["warp_psnr_before"] < refine.FINE_WARP_MIN_PSNR - refine.FINE_WARP_SKIP_MARGIN
+    else:
+        assert d["fine_warp_kept"] is (d["warp_psnr"] >= refine.FINE_WARP_MIN_PSNR), d
+
+
 def test_fine_against_landmarks_refines_a_perturbed_pose(room_map, room_scene):
     """From the truth moved 5 cm / 1 deg: Fine (landmarks, warp kept where the aligned
     render explains the query) ends near the truth; the paper's feature-map Fine too."""
@@ -161,8 +201,7 @@ def test_fine_against_landmarks_refines_a_perturbed_pose(room_map, room_scene):
             assert r.localized
             assert r.diagnostics["fine_matching"] == ("landmarks" if name == "auto" else "features")
             errs[name].append(pose_errors(r.R, r.t, f.R, f.t))
-        if "warp_psnr" in r.diagnostics:
-            assert r.diagnostics["fine_warp_kept"] == (r.diagnostics["warp_psnr"] >= 30.0)
+            _check_warp_gate(r.diagnostics, gated=name == "auto" and r.diagnostics.get("fine_matches") is not None)
     # measured (5 cm / 1 deg start, median over the 6 queries) over six builds of this map
     # (benchmarks/trained_map_margins.py, seeds 0-5): auto 0.47-1.43 cm / 0.083-0.289 deg,
     # features 0.64-1.06 cm / 0.107-0.193 deg; with the compiled SSIM (another rounding in

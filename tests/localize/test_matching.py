@@ -38,7 +38,7 @@ SHAPES = [(1, 1, 64), (5, 1, 64), (7, 15, 64), (6, 16, 64), (13, 17, 64), (1000,
 
 @needs_cpp
 @pytest.mark.parametrize("K,N,D", SHAPES)
-def test_compiled_search_matches_brute_force(K, N, D):
+def test_compiled_search_matches_brute_force(cpu_target, K, N, D):
     desc, targets = _unit(K, D, 1), _unit(N, D, 2)
     ref_arg, ref_best, ref_sec = _brute(desc, targets)
     arg, best, sec = nearest_neighbours(desc, targets, second=True, backend="cpp")
@@ -62,7 +62,7 @@ def test_compiled_search_agrees_with_the_torch_path(chunk):
 
 
 @needs_cpp
-def test_ties_keep_the_lowest_index_and_count_as_second():
+def test_ties_keep_the_lowest_index_and_count_as_second(cpu_target):
     targets = _unit(40, 64, 5)
     targets = torch.cat([targets, targets[7:8], targets[30:31]])  # rows 40, 41 repeat 7 and 30
     desc = targets[[7, 30, 3]].clone()
@@ -74,16 +74,24 @@ def test_ties_keep_the_lowest_index_and_count_as_second():
 
 
 @needs_cpp
-def test_threads_do_not_change_the_result():
+def test_threads_do_not_change_the_result(cpu_target):
+    """Bit for bit the same for 1 to 4 threads: each dot is summed over D in one order and
+    the per-thread top twos merge exactly (maxima, ties to the lower index); duplicated
+    targets in other tiles make ties across threads."""
     desc, targets = _unit(97, 64, 6), _unit(3001, 64, 7)
+    targets[2900:2997] = desc  # each query's exact match is also found far from its twin
+    targets[5:102] = desc
     n = torch.get_num_threads()
+    runs = []
     try:
-        torch.set_num_threads(1)
-        one = nearest_neighbours(desc, targets, second=True, backend="cpp")
+        for threads in (1, 2, 3, 4):
+            torch.set_num_threads(threads)
+            runs.append(nearest_neighbours(desc, targets, second=True, backend="cpp"))
     finally:
         torch.set_num_threads(n)
-    many = nearest_neighbours(desc, targets, second=True, backend="cpp")
-    assert all(torch.equal(x, y) for x, y in zip(one, many))
+    assert torch.equal(runs[0][0], torch.arange(5, 102))
+    for other in runs[1:]:
+        assert all(torch.equal(x, y) for x, y in zip(runs[0], other))
 
 
 @needs_cpp

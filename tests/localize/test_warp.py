@@ -137,7 +137,7 @@ def _cpp_or_skip():
 
 @pytest.mark.parametrize("n_par", [6, 8])
 @pytest.mark.parametrize("ab", [(0.0, 0.0), (0.2, -0.1)], ids=["unit-gain", "gain-and-bias"])
-def test_compiled_level_terms_match_torch(n_par, ab):
+def test_compiled_level_terms_match_torch(cpu_target, n_par, ab):
     """The compiled kernel's Huber sum, valid count and normal equations of one level
     equal the PyTorch reference's: a textured random query with its gradients, points
     inside, on and outside the image border and behind the camera, residuals on both
@@ -165,6 +165,30 @@ def test_compiled_level_terms_match_torch(n_par, ab):
             assert got.H is None and got.g is None
     r = GN._residuals(level, *pose, jacobian=False)[0]
     assert bool((r.abs() > k).any()) and bool((r.abs() <= k).any())  # both Huber regimes exercised
+
+
+def test_compiled_level_terms_are_the_same_for_any_thread_count(cpu_target):
+    """The kernel sums fixed chunks of pixels and adds the chunks in order: bit for bit
+    the same Huber sum and normal equations for 1 to 4 threads (many chunks per thread)."""
+    H, Wd = 96, 128
+    g = torch.Generator().manual_seed(8)
+    q = F.avg_pool2d(torch.rand(1, 3, H + 3, Wd + 3, generator=g, dtype=F64), 4, stride=1)
+    X = _camera_points(20000, K64, Wd, H, margin=-4.0, seed=9)
+    level = WI._Level(K64, Wd, H, torch.cat([q, WI._gradients(q)], 1), X,
+                      torch.rand(20000, 3, generator=g, dtype=F64))
+    pose = (*POSE, torch.tensor((0.1, 0.02), dtype=F64))
+    n = torch.get_num_threads()
+    runs = []
+    try:
+        for threads in (1, 2, 3, 4):
+            torch.set_num_threads(threads)
+            runs.append(GN._terms_cpp(level, pose, 0.1, 8, True))
+    finally:
+        torch.set_num_threads(n)
+    assert runs[0].n_ok > 15000
+    for other in runs[1:]:
+        assert other.huber_sum == runs[0].huber_sum and other.n_ok == runs[0].n_ok
+        assert torch.equal(other.H, runs[0].H) and torch.equal(other.g, runs[0].g)
 
 
 def test_compiled_warp_reaches_the_torch_warps_pose(exact_room):

@@ -62,7 +62,7 @@ def _cpp_or_skip():
 
 @pytest.mark.parametrize("shape", [(6, 7, 3), (24, 31, 3), (64, 48, 3), (17, 40, 1), (33, 12, 4)])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_compiled_ssim_matches_kornia_value_and_gradient(shape, dtype):
+def test_compiled_ssim_matches_kornia_value_and_gradient(cpu_target, shape, dtype):
     """The compiled SSIM (the training loss on CPU: y the target, no gradient) against
     kornia: value and d/dx, down to images just larger than the window's radius (every
     pixel then within the reflected border)."""
@@ -81,6 +81,28 @@ def test_compiled_ssim_matches_kornia_value_and_gradient(shape, dtype):
     scale = float(out["kornia"][1].abs().max())
     assert scale > 0
     assert torch.allclose(out["cpp"][1], out["kornia"][1], atol=tol * scale * 10, rtol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_ssim_is_the_same_for_any_thread_count(cpu_target, dtype):
+    """The mean sums one partial per row, the rows in order; the gradient has no sum
+    across threads: value and d/dx bit for bit the same for 1 to 4 threads."""
+    g = torch.Generator().manual_seed(5)
+    y = torch.rand(61, 83, 3, generator=g, dtype=dtype)
+    x0 = (y + 0.2 * torch.randn(y.shape, generator=g, dtype=dtype)).clamp(0, 1)
+    n = torch.get_num_threads()
+    runs = []
+    try:
+        for threads in (1, 2, 3, 4):
+            torch.set_num_threads(threads)
+            x = x0.clone().requires_grad_(True)
+            v = ssim(x, y, backend="cpp")
+            v.backward()
+            runs.append((v.detach(), x.grad))
+    finally:
+        torch.set_num_threads(n)
+    for v, grad in runs[1:]:
+        assert torch.equal(v, runs[0][0]) and torch.equal(grad, runs[0][1])
 
 
 def test_compiled_ssim_gradcheck():

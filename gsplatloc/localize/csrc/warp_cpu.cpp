@@ -11,12 +11,11 @@
 //   J_c = gx_c du/dxi + gy_c dv/dxi (left se(3) increment, xi = (v, w)), then
 //   d r / d(log gain, bias) = (-exp(ab0) ref_c, -1);
 //   H = sum w J J^T, g = sum w J r over valid pixels and channels (the caller divides).
-// Threads: OpenMP over pixels (static schedule), per-thread sums reduced in thread order:
-// deterministic for a given thread count.
+// Threads: OpenMP over fixed chunks of CHUNK pixels, each summed in pixel order, and the
+// chunks' sums added in chunk order: the same bits for any thread count.
 #include <torch/types.h>
 
-#include <omp.h>
-
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
@@ -24,6 +23,8 @@ namespace {
 
 constexpr int MAXP = 8;  // (v, w, log gain, bias)
 constexpr int MAXC = 8;  // colour channels handled per pixel
+constexpr int64_t CHUNK = 1024;  // pixels per partial sum (independent of the thread count)
+constexpr int STRIDE = MAXP * MAXP + MAXP + 2;  // one partial: H, g, Huber sum, valid count
 
 }  // namespace
 
@@ -54,15 +55,14 @@ std::vector<torch::Tensor> warp_terms(const torch::Tensor& X, const torch::Tenso
   const double fx = k[0], fy = k[4], cx = k[2], cy = k[5];
   const double umax = double(Wq) - 1.0, vmax = double(Hq) - 1.0;
   const int np = int(n_par);
-  const int stride = MAXP * MAXP + MAXP + 2;
-  const int nt = omp_get_max_threads();
-  std::vector<double> acc(size_t(nt) * stride, 0.0);
+  const int64_t chunks = (P + CHUNK - 1) / CHUNK;
+  std::vector<double> acc(size_t(chunks) * STRIDE, 0.0);
 
-#pragma omp parallel num_threads(nt)
-  {
-    double Hl[MAXP * MAXP] = {0}, gl[MAXP] = {0}, hsum = 0.0, nok = 0.0;
-#pragma omp for schedule(static)
-    for (int64_t i = 0; i < P; ++i) {
+#pragma omp parallel for schedule(static)
+  for (int64_t ch = 0; ch < chunks; ++ch) {
+    double Hl[MAXP * MAXP] = {0}, gl[MAXP] = {0}, hsum = 0.0, nok = 0.0;  // locals: no aliasing with the inputs
+    const int64_t end = std::min(P, (ch + 1) * CHUNK);
+    for (int64_t i = ch * CHUNK; i < end; ++i) {
       const double* x = xp + 3 * i;
       const double X0 = rm[0] * x[0] + rm[1] * x[1] + rm[2] * x[2] + tv[0];
       const double X1 = rm[3] * x[0] + rm[4] * x[1] + rm[5] * x[2] + tv[1];
@@ -106,9 +106,9 @@ std::vector<torch::Tensor> warp_terms(const torch::Tensor& X, const torch::Tenso
         }
       }
     }
-    double* mine = acc.data() + size_t(omp_get_thread_num()) * stride;
-    for (int p = 0; p < MAXP * MAXP; ++p) mine[p] = Hl[p];
-    for (int p = 0; p < MAXP; ++p) mine[MAXP * MAXP + p] = gl[p];
+    double* mine = acc.data() + size_t(ch) * STRIDE;
+    std::copy(Hl, Hl + MAXP * MAXP, mine);
+    std::copy(gl, gl + MAXP, mine + MAXP * MAXP);
     mine[MAXP * MAXP + MAXP] = hsum;
     mine[MAXP * MAXP + MAXP + 1] = nok;
   }
@@ -118,8 +118,8 @@ std::vector<torch::Tensor> warp_terms(const torch::Tensor& X, const torch::Tenso
   double* ho = Hout.data_ptr<double>();
   double* go = gout.data_ptr<double>();
   double* so = stats.data_ptr<double>();
-  for (int th = 0; th < nt; ++th) {  // thread order: deterministic sums
-    const double* a = acc.data() + size_t(th) * stride;
+  for (int64_t ch = 0; ch < chunks; ++ch) {  // chunk order: the same for any thread count
+    const double* a = acc.data() + size_t(ch) * STRIDE;
     for (int p = 0; p < np; ++p) {
       go[p] += a[MAXP * MAXP + p];
       for (int q = p; q < np; ++q) ho[p * np + q] += a[p * MAXP + q];

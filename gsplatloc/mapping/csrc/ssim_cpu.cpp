@@ -159,20 +159,27 @@ std::vector<torch::Tensor> ssim_forward_t(const torch::Tensor& x, const torch::T
   blur_w(mom.data_ptr<S>(), tmp.data_ptr<S>(), H, W, M, w, r);
   blur_h(tmp.data_ptr<S>(), mom.data_ptr<S>(), H, W, M, w, r);  // mom <- blurred moments
   const S* B = mom.data_ptr<S>();
-  double total = 0.0;
-#pragma omp parallel for schedule(static) reduction(+ : total)
-  for (int64_t q = 0; q < H * W; ++q) {
-    const S* b = B + q * M;
-    double part = 0.0;
-    for (int64_t c = 0; c < C; ++c) {
-      const S mu1 = b[c], mu2 = b[C + c], e11 = b[2 * C + c], e22 = b[3 * C + c], e12 = b[4 * C + c];
-      const S mu11 = mu1 * mu1, mu22 = mu2 * mu2, mu12 = mu1 * mu2;
-      const S num = (S(2) * mu12 + S(SSIM_C1)) * (S(2) * (e12 - mu12) + S(SSIM_C2));
-      const S den = (mu11 + mu22 + S(SSIM_C1)) * ((e11 - mu11) + (e22 - mu22) + S(SSIM_C2));
-      part += double(num / (den + S(SSIM_EPS)));
+  // one partial sum per row, added in row order: the same bits for any thread count
+  std::vector<double> rows(size_t(H), 0.0);
+#pragma omp parallel for schedule(static)
+  for (int64_t y = 0; y < H; ++y) {
+    double row = 0.0;
+    for (int64_t q = y * W; q < (y + 1) * W; ++q) {
+      const S* b = B + q * M;
+      double part = 0.0;
+      for (int64_t c = 0; c < C; ++c) {
+        const S mu1 = b[c], mu2 = b[C + c], e11 = b[2 * C + c], e22 = b[3 * C + c], e12 = b[4 * C + c];
+        const S mu11 = mu1 * mu1, mu22 = mu2 * mu2, mu12 = mu1 * mu2;
+        const S num = (S(2) * mu12 + S(SSIM_C1)) * (S(2) * (e12 - mu12) + S(SSIM_C2));
+        const S den = (mu11 + mu22 + S(SSIM_C1)) * ((e11 - mu11) + (e22 - mu22) + S(SSIM_C2));
+        part += double(num / (den + S(SSIM_EPS)));
+      }
+      row += part;
     }
-    total += part;
+    rows[size_t(y)] = row;
   }
+  double total = 0.0;
+  for (int64_t y = 0; y < H; ++y) total += rows[size_t(y)];
   auto value = torch::full({}, total / double(H * W * C), opts);
   return {value, mom};
 }

@@ -7,6 +7,7 @@
 #include <torch/python.h>
 
 #include <cstdint>
+#include <string>
 #include <vector>
 
 // Compositing (rasterize_cpu.cpp).
@@ -49,6 +50,19 @@ std::vector<torch::Tensor> ssim_forward(const torch::Tensor& x, const torch::Ten
 torch::Tensor ssim_backward(const torch::Tensor& x, const torch::Tensor& y, const torch::Tensor& win,
                             const torch::Tensor& blurred, double grad);
 
+// The SIMD paths this build compiled: "avx512", "avx2" or "scalar" (gsplatloc.compiled's
+// CPU target; an exported name, so modules of several targets loaded side by side each
+// answer their own).
+std::string compiled_isa() {
+#if defined(__AVX512F__)
+  return "avx512";
+#elif defined(__AVX2__)
+  return "avx2";
+#else
+  return "scalar";
+#endif
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &composite_forward, "composite forward (CPU)");
   m.def("backward", &composite_backward, "composite backward (CPU)");
@@ -62,4 +76,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("ssim_forward", &ssim_forward, "mean SSIM of two [H,W,C] images and the blurred moments (CPU)");
   m.def("ssim_backward", &ssim_backward, "d mean SSIM / d x (CPU)");
   m.def("num_threads", &omp_threads);
+  m.def("isa", &compiled_isa, "the SIMD paths compiled: avx512, avx2 or scalar");
 }
