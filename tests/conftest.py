@@ -25,7 +25,9 @@ def room_map(room_scene, tmp_path_factory):
     """(GaussianMap, map folder) after a short training run on the room."""
     from gsplatloc.mapping import TrainConfig, build_map
 
-    seed = int(os.environ.get("GSPLATLOC_TEST_SEED", "0"))  # another build of the map: limits hold over seeds 0-7
+    # another build of the map; the trained-map limits are set over seeds 0-2 x the CPU paths x
+    # 1-2 threads (benchmarks/trained_map_margins.py)
+    seed = int(os.environ.get("GSPLATLOC_TEST_SEED", "0"))
     torch.manual_seed(seed)
     out = tmp_path_factory.mktemp("map") / "m"
     gm = build_map(room_scene, TrainConfig(**TRAIN, seed=seed), out=out, progress=False)

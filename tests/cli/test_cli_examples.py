@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import MADE_SCENE_ARGS
+
 ROOT = Path(__file__).resolve().parents[2]
 GSPLATLOC = str(Path(sys.executable).parent / "gsplatloc")
 #: the fixture room: small, so that each example takes seconds
@@ -122,14 +124,16 @@ def _poses_and_report(map_dir: Path, scene_dir: Path, root: Path) -> tuple[Path,
 
 @pytest.fixture(scope="module")
 def fixture_paths(tmp_path_factory) -> dict:
-    """The room, its map (built by the CLI), poses and a report of it, and the other inputs."""
+    """The room, its map (built by the CLI's main in this process: the examples run it as a
+    subprocess), poses and a report of it, and the other inputs."""
+    from gsplatloc.cli import main
     from gsplatloc.synthetic import make_scene
 
     root = tmp_path_factory.mktemp("cli_examples")
     scene = make_scene(root / "scene", seed=0, **ROOM)  # seed 0: the demo's room, see test_cli_example_runs
     map_dir = root / "map"
-    _run(["build-map", str(scene), "--out", str(map_dir), "--iterations", MAP_ITERATIONS, "--device", "cpu",
-          "--no-exposure"], root)
+    assert main(["build-map", str(scene), "--out", str(map_dir), "--iterations", MAP_ITERATIONS, "--device", "cpu",
+                 "--no-exposure"]) == 0
     poses, report = _poses_and_report(map_dir, scene, root)
     return {"root": root, "SCENE": scene, "MAP": map_dir, "POSES.txt": poses, "REPORT.json": report,
             **_write_inputs(root, scene, poses)}
@@ -202,10 +206,16 @@ def test_docs_have_examples_of_every_command():
 
 
 @pytest.mark.parametrize("example", _params())
-def test_cli_example_runs(example, fixture_paths, tmp_path):
+def test_cli_example_runs(example, fixture_paths, tmp_path, request):
     """One example of docs/cli.md, as a subprocess: exit 0 and its outputs written."""
     args = concrete(example, fixture_paths, tmp_path)
-    command = args[0]
+    command, ran = args[0], False
+    if command == "make-scene" and args[2:] == MADE_SCENE_ARGS:
+        # the same command as the session's make-scene run (tests/conftest.py made_scene):
+        # its full-size room is written once per session
+        done, out = request.getfixturevalue("made_scene")
+        assert done.returncode == 0, f"{example}: exit {done.returncode}\n{done.stdout}\n{done.stderr}"
+        args[1], ran = str(out), True
     if command in SERVERS:
         pytest.importorskip("viser" if command == "view" else "fastapi")
         body = _serve_in_background(args, SERVERS[command], tmp_path)
@@ -217,7 +227,8 @@ def test_cli_example_runs(example, fixture_paths, tmp_path):
         # fixture's small room (seed 0), so that the run takes seconds (make-scene's example
         # writes the full-size room)
         shutil.copytree(fixture_paths["SCENE"], tmp_path / "demo_out" / "scene")
-    _run(args, tmp_path)
+    if not ran:
+        _run(args, tmp_path)
     if "--out" in args:
         out = Path(args[args.index("--out") + 1])
         assert out.exists(), f"{example}: no {out}"

@@ -202,16 +202,10 @@ def test_fine_against_landmarks_refines_a_perturbed_pose(room_map, room_scene):
             assert r.diagnostics["fine_matching"] == ("landmarks" if name == "auto" else "features")
             errs[name].append(pose_errors(r.R, r.t, f.R, f.t))
             _check_warp_gate(r.diagnostics, gated=name == "auto" and r.diagnostics.get("fine_matches") is not None)
-    # measured (5 cm / 1 deg start, median over the 6 queries) over six builds of this map
-    # (benchmarks/trained_map_margins.py, seeds 0-5): auto 0.47-1.43 cm / 0.083-0.289 deg,
-    # features 0.64-1.06 cm / 0.107-0.193 deg; with the compiled SSIM (another rounding in
-    # training) auto 0.65-2.27 / 0.092-0.427, features 0.66-1.28 / 0.135-0.217; with
-    # sparse_depth_weight 0.5 auto 0.67-0.92 / 0.112-0.154, features 0.79-1.37 / 0.155-0.275; with the
-    # projection's vectorised backward auto 0.74-1.46 / 0.112-0.289, features 0.98-1.33 /
-    # 0.138-0.233; with the backward's sums merged in block order (seeds 0-7) auto 0.79-1.45
-    # / 0.123-0.284, features 0.80-1.46 / 0.125-0.332. With Fine's
-    # earlier radii (12, 6, 4) px, smaller than the start's ~20 px error, auto ended 2.9
-    # and 3.2 cm off on two of five
+    # medians over the 6 queries from the 5 cm / 1 deg start, 14 builds (seeds 0-1 x
+    # scalar/avx2/avx512, seed 2 x avx512; 1-2 threads)
+    # (benchmarks/trained_map_margins.py "fine_from_perturbed"): auto 0.71-1.29 cm /
+    # 0.097-0.238 deg, features 0.77-1.43 cm / 0.143-0.321 deg; limits 3 cm / 0.55 deg
     for name, e in errs.items():
         t, rot = np.median([x[0] for x in e]), np.median([x[1] for x in e])
         assert t < 0.03 and rot < 0.55, (name, t, rot)

@@ -6,76 +6,48 @@ import numpy as np
 import pytest
 
 from gsplatloc.errors import GsplatlocError
-from gsplatloc.evaluation.evaluate import evaluate
 from gsplatloc.geometry import rotation_from_axis_angle
 from helpers import pose_errors
 
-# Figures measured on the session map (conftest: 400 iterations on the 256x192 room), medians
-# over its 6 queries, translation cm / rotation deg, on two maps that differ only in the
-# random stream of their splits: Coarse 8.44 / 1.86 and 5.40 / 1.15 (recall 10 cm 5 deg 3/6,
-# 5/6), Base 0.94 / 0.160 and 0.99 / 0.128 (2 cm 2 deg 5/6), Fine 1.03 / 0.177 and
-# 1.04 / 0.131 (5/6). With sparse depth supervision and Fine against the landmarks:
-# Coarse 7.12 / 1.23, Base 0.96 / 0.189 (5/6), Fine 0.98 / 0.176 (4/6). Tolerances: about
-# 2.5x the worse figure (Coarse: 1.4x / 1.6x, its spread between maps is wide).
+# Limits on the session map (conftest: 400 iterations on the 256x192 room), medians over its
+# 6 queries: each at least 10 % beyond the worst of 14 builds (seeds 0-1 x scalar/avx2/avx512
+# and seed 2 x avx512, 1-2 threads each),
+# measured by benchmarks/trained_map_margins.py (ranges at each assert; the builds and their
+# min / max: benchmarks/results/cpu/trained_map_margins*.json).
 
 
 @pytest.fixture(scope="module")
-def room_report(room_localizer, room_scene):
-    return evaluate(room_localizer, room_scene, ("coarse", "base", "fine"), progress=False)
+def room_report(room_evaluation):
+    """evaluate() of Coarse, Base and Fine on the room (the session's one run)."""
+    return room_evaluation[0]
 
 
 def test_coarse_recovers_known_poses(room_report):
     b = room_report["variants"]["coarse"]
-    # against the map's landmarks (4 px PnP, the loose threshold as a fallback) all 6 are
-    # localized (measured); matching the Gaussians' features two were marginal (4-6 of 6)
-    assert b["num_queries"] == 6 and b["num_localized"] >= 5, b["num_localized"]
-    # within a few percent of the 5 m room (measured 8.44 / 1.86 and 5.40 / 1.15)
+    # the 14 builds: localized 4-6 of 6; limit 3
+    assert b["num_queries"] == 6 and b["num_localized"] >= 3, b["num_localized"]
+    # 1.37-4.07 cm / 0.27-0.84 deg; limits 12 / 3 (a few percent of the 5 m room)
     assert b["median_translation_cm"] < 12.0, b["median_translation_cm"]
     assert b["median_rotation_deg"] < 3.0, b["median_rotation_deg"]
+    # recall 10 cm / 5 deg 4-6 of 6; limit 3
     assert b["recall"]["10cm_5deg"] >= 0.5
 
 
 def test_base_and_fine_refine_coarse(room_report):
     v = room_report["variants"]
     c, b, f = (v[k]["median_translation_cm"] for k in ("coarse", "base", "fine"))
-    # (at most 0.37-0.38 over seeds 0-5 below, both releases; on seed 6 of the previous
-    # release, whose Coarse was unusually good, 2.52 cm, Base / Coarse 0.52). With the
-    # opacity term Coarse is better (benchmarks/trained_map_margins.py 0 1 2 3 4 5 6 7:
-    # Coarse 1.72-3.07 cm, Base 0.87-1.49, Fine, the mean with Base's pose, 0.68-1.29);
-    # Base / Coarse 0.38-0.66 and 0.85 (seed 3), Fine / Coarse 0.31-0.66 and 0.71 (seed 3).
-    # With the backward's sums merged in block order (another rounding, any thread count),
-    # seeds 0-7: Coarse 0.98-3.72, Base / Coarse 0.25-0.69 and 0.98 on seed 1, whose Coarse
-    # (0.98 cm) was already at Base's own level on this map (0.81-1.31 cm over the eight):
-    # Base improves on Coarse by 5 % or is within 1 cm
-    assert b < max(0.95 * c, 1.0), (c, b)
+    # the 14 builds: Coarse 1.37-4.07 cm, Base / Coarse 0.19-0.84,
+    # Fine / Coarse 0.19-0.76; limits 0.95 and 0.85
+    assert b < 0.95 * c, (c, b)
     assert f < 0.85 * c, (c, f)
+    # rotation: Base / Coarse 0.18-0.66, Fine / Coarse 0.17-0.56; limit 1
     assert v["base"]["median_rotation_deg"] < v["coarse"]["median_rotation_deg"]
     assert v["fine"]["median_rotation_deg"] < v["coarse"]["median_rotation_deg"]
-    # centimetres / degrees on a 256x192 image of a 5 m room. Over six builds of the map
-    # (benchmarks/trained_map_margins.py, training seeds 0-5; vectorised row sums in the
-    # compiled backward, Fine's radii (24, 12, 4)): Base 0.49-2.19 cm / 0.109-0.492 deg,
-    # Fine 0.51-1.55 / 0.083-0.289, Base / Coarse at most 0.37, Fine / Coarse 0.26; with
-    # the compiled SSIM (another float rounding in training): Base 0.67-1.44 / 0.090-0.315,
-    # Fine 0.65-2.46 / 0.098-0.352, Base / Coarse 0.37, Fine / Coarse 0.38; with
-    # sparse_depth_weight 0.5 (the default since): Coarse 1.64-2.21, Base 0.84-1.29 /
-    # 0.137-0.240, Fine 0.62-1.28 / 0.101-0.237, Base / Coarse 0.38-0.64, Fine / Coarse
-    # 0.28-0.65, 2 cm / 2 deg recall 5-6 of 6; with the blocked feature dots of the
-    # compiled backward (another float rounding): Coarse 1.66-3.16, Base 0.78-1.12 /
-    # 0.126-0.204, Fine 0.80-1.05 / 0.117-0.195, Base / Coarse 0.32-0.65, Fine / Coarse
-    # 0.32-0.64, recall 4-6 of 6; and its 2 x 2 tile blocks (sums added per block): Coarse
-    # 1.53-3.44, Base 0.92-1.26 / 0.121-0.260, Fine 0.92-1.16 / 0.113-0.220, Base / Coarse
-    # 0.29-0.82, Fine / Coarse 0.30-0.76, recall 4-6 of 6; with the projection's backward on
-    # 8 Gaussians at once (another rounding): Coarse 1.37-2.42, Base 0.84-1.29 /
-    # 0.154-0.232, Fine 0.64-1.24 / 0.110-0.233, Base / Coarse 0.41-0.69, Fine / Coarse
-    # 0.40-0.68, recall 4-6 of 6; with the backward's sums merged in block order (seeds
-    # 0-7): Base 0.81-1.31 / 0.118-0.246, Fine 0.80-1.29 / 0.112-0.228, Fine / Coarse
-    # 0.29-0.82, recall 4-6 of 6
+    # the 14 builds: Base 0.67-1.16 cm / 0.087-0.207 deg, Fine
+    # 0.62-1.12 / 0.075-0.216; limits 3 cm, 0.6 / 0.45 deg
     assert b < 3.0 and f < 3.0, (b, f)
     assert v["base"]["median_rotation_deg"] < 0.6 and v["fine"]["median_rotation_deg"] < 0.45
-    # 2 cm / 2 deg recall: 4-6 of 6 on most builds, 3 of 6 on the worst of eight builds that
-    # differed only in float rounding (compiled vs torch projection, 1 or 2 threads, seeds
-    # 0-2: Base median 0.68-1.65 cm), and on two of the six builds above (Fine: 4-5 of 6),
-    # so at least half
+    # 2 cm / 2 deg recall: Base 4-6 of 6, Fine 4-6 (the 14 builds); limit 3
     assert v["base"]["recall"]["2cm_2deg"] >= 3 / 6 and v["fine"]["recall"]["2cm_2deg"] >= 3 / 6
 
 
@@ -125,14 +97,10 @@ def prior_refinements(localizer, scene, n: int = 3) -> list:
 
 
 def test_prior_is_refined_back_to_the_truth(room_localizer, room_scene):
-    """8 cm / 2.5 deg off. Over six builds of the test map (seeds 0-5, compiled SSIM;
-    benchmarks/trained_map_margins.py "prior"): per query 0.25-3.44 cm / 0.057-0.66 deg,
-    medians 0.55-1.22 cm / 0.081-0.285 deg (the limit of 0.4x the start, 3.2 cm, was set on
-    one build, 2.75 cm; seed 0 now ends one query at 3.44; with sparse_depth_weight 0.5:
-    per query 0.50-1.94 cm / 0.057-0.377 deg, medians 0.85-1.28 / 0.132-0.215; with the
-    backward's sums merged in block order, seeds 0-7: per query at most 3.25 cm / 0.685 deg,
-    medians 0.92-1.28 / 0.149-0.246). Each query must end well inside
-    its start (< 0.5x: 4 cm / 1.25 deg), the median near the truth."""
+    """8 cm / 2.5 deg off: each query ends well inside its start (< 0.5x), the median near
+    the truth. The 14 builds (benchmarks/trained_map_margins.py "prior"): per query at most
+    0.31x / 0.19x the start (2.45 cm / 0.46 deg), medians 0.75-1.39 cm /
+    0.111-0.243 deg; limits 0.5x, 2.5 cm / 0.4 deg."""
     errors = []
     for e0, e1 in prior_refinements(room_localizer, room_scene):
         assert e1 is not None
@@ -152,12 +120,13 @@ def test_wrong_intrinsics_are_a_clear_error(room_localizer, room_scene):
         room_localizer.localize(f.load_image(), f.camera.K, variant="nope")
 
 
-def test_query_with_other_intrinsics(room_localizer, room_scene):
+def test_query_with_other_intrinsics(room_localizer, room_localized, room_scene):
     """A query from a different camera (cropped and zoomed: other focal, principal point and
-    size) localizes with its own K about as well as the original image with the original K
-    (measured on two maps: 0.45 / 0.127 and 1.27 / 0.272 cm / deg, the original 0.54 / 0.124
-    and 0.89 / 0.125); with the original K instead of its own it lands far off (measured
-    62 cm / 3.4 deg and 65 cm / 2.8 deg): the K given is the one used."""
+    size) localizes with its own K near the truth as the original image with the original K
+    does; with the original K instead of its own it lands far off: the K given is the one
+    used. The 14 builds (benchmarks/trained_map_margins.py "other_intrinsics"): the original
+    0.50-1.27 cm / 0.063-0.232 deg, the crop 0.37-3.67 cm / 0.094-0.673 deg (limits 3 and
+    4.5 cm, 0.8 deg), with the wrong K 66-68 cm off where localized (6 of the builds; limit 10 cm)."""
     import cv2
 
     f = room_scene.queries[2]
@@ -172,13 +141,13 @@ def test_query_with_other_intrinsics(room_localizer, room_scene):
     K[1, 2] -= y0
     K[0] *= zoom.shape[1] / crop.shape[1]
     K[1] *= zoom.shape[0] / crop.shape[0]
-    base = room_localizer.localize(img, f.camera.K, variant="base")
+    base = room_localized(f, "base")
     other = room_localizer.localize(zoom, K, variant="base")
     assert base.localized and other.localized, (base.reason, other.reason)
     e_base = pose_errors(base.R, base.t, f.R, f.t)
     e_other = pose_errors(other.R, other.t, f.R, f.t)
     assert e_base[0] < 0.03 and e_base[1] < 0.8, e_base
-    assert e_other[0] < 0.03 and e_other[1] < 0.8, (e_base, e_other)
+    assert e_other[0] < 0.045 and e_other[1] < 0.8, (e_base, e_other)
     wrong = room_localizer.localize(zoom, f.camera.K, variant="base")
     assert not wrong.localized or pose_errors(wrong.R, wrong.t, f.R, f.t)[0] > 0.1
 
@@ -226,9 +195,13 @@ def test_fine_warp_sharpness_gate(room_localizer, room_scene, monkeypatch):
         d = room_localizer.localize(img, f.camera.K, variant="fine").diagnostics
         assert np.isfinite(d["warp_sharpness_ratio"]) and d["warp_sharpness_ratio"] > 0
         if always:
-            assert "fine_warp_kept" not in d and "warp_loss" in d, d.keys()
-        else:
-            assert "fine_warp_kept" in d
+            assert "fine_warp_kept" not in d and "warp_psnr_before" not in d and "warp_loss" in d, d.keys()
+        elif d.get("fine_warp_skipped"):  # the PSNR at Fine's pose is already far below the limit
+            assert d["fine_warp_kept"] is False and "warp_loss" not in d
+            assert d["warp_psnr_before"] < refine.FINE_WARP_MIN_PSNR - refine.FINE_WARP_SKIP_MARGIN, d
+        else:  # warped, and kept where the aligned render reaches the limit
+            assert d["warp_psnr_before"] >= refine.FINE_WARP_MIN_PSNR - refine.FINE_WARP_SKIP_MARGIN, d
+            assert "warp_loss" in d and d["fine_warp_kept"] is (d["warp_psnr"] >= refine.FINE_WARP_MIN_PSNR), d
 
 
 def test_mean_pose_is_the_midpoint():
@@ -247,19 +220,27 @@ def test_mean_pose_is_the_midpoint():
     assert rotation_angle_deg(R, Ra) == pytest.approx(rotation_angle_deg(R, Rb), abs=1e-9)
 
 
-def test_fine_is_the_mean_of_its_pose_and_bases(room_localizer, room_scene):
+def test_fine_is_the_mean_of_its_pose_and_bases(room_localizer, room_scene, monkeypatch):
     """fine_mean_with_base: Fine's pose is the mean of the pose Fine gives without it and of
-    Base's (the same warp from the Coarse pose), and its time includes that warp."""
+    Base's (the same warp from the Coarse pose, run once more for Fine)."""
     import dataclasses
 
-    from gsplatloc.localize import Localizer
+    from gsplatloc.localize import Localizer, refine
     from gsplatloc.localize.refine import _mean_pose
 
     f = room_scene.queries[2]
     img = f.load_image()
-    run = {}
+    run, warps = {}, {}
+    real_warp = refine.WarpStage.warp
+
+    def counted(self, *a, **kw):
+        warps[on] += 1
+        return real_warp(self, *a, **kw)
+
+    monkeypatch.setattr(refine.WarpStage, "warp", counted)
     for on in (True, False):
         cfg = dataclasses.replace(room_localizer.config, fine_mean_with_base=on)
+        warps[on] = 0
         run[on] = Localizer(room_localizer.map, device="cpu", config=cfg).localize_variants(
             img, f.camera.K, ("base", "fine"))
     d = run[True]["fine"].diagnostics
@@ -269,7 +250,7 @@ def test_fine_is_the_mean_of_its_pose_and_bases(room_localizer, room_scene):
     np.testing.assert_allclose(run[True]["fine"].R, R, atol=1e-6)
     np.testing.assert_allclose(run[True]["fine"].t, t, atol=1e-6)
     assert "fine_base_pose" not in run[False]["fine"].diagnostics
-    assert run[True]["fine"].timing["refine"] > run[False]["fine"].timing["refine"]
+    assert warps[True] == warps[False] + 1 and warps[False] >= 1, warps  # the extra warp is Fine's
 
 
 def test_mean_pose_of_three():

@@ -150,21 +150,12 @@ def test_coarse_with_landmarks_recovers_the_poses(room_map, room_scene, landmark
     tl = np.median([e[0] for e in el])
     rl = np.median([e[1] for e in el])
     tg = np.median([e[0] for e in eg])
-    # measured over six builds of this short map (benchmarks/trained_map_margins.py, seeds
-    # 0-5): landmarks 4.2-7.4 cm / 0.74-1.46 deg, Gaussians 5.5-8.8 cm, landmarks /
-    # Gaussians 0.49-1.18; with the compiled SSIM (another float rounding in training)
-    # landmarks 3.8-9.0 cm / 0.55-1.92 deg, Gaussians 5.9-9.7 cm, ratio 0.39-1.53; with
-    # sparse_depth_weight 0.5 landmarks 1.6-2.2 cm / 0.34-0.50 deg, Gaussians 5.8-11.2 cm,
-    # ratio 0.15-0.38 (their depth from the renders is then exact); with the blocked
-    # feature dots of the compiled backward landmarks 1.7-3.2 cm / 0.26-0.58 deg, Gaussians
-    # 5.2-10.0 cm, ratio 0.19-0.38; with its 2 x 2 tile blocks 1.5-3.4 cm / 0.34-0.58 deg,
-    # Gaussians 6.3-10.6 cm, ratio 0.18-0.48; with the projection's vectorised backward
-    # 1.4-2.4 cm / 0.24-0.47 deg, Gaussians 6.6-11.6 cm, ratio 0.14-0.30; with the
-    # backward's sums merged in block order (seeds 0-7) 1.0-3.7 cm / 0.20-0.69 deg, Gaussians
-    # 6.5-10.7 cm, ratio 0.12-0.44. On this
-    # map the two are close and each seed draws its own (their gain is on the real scenes,
-    # README), so this checks that the landmarks localize at the Gaussians' level, not that
-    # they beat them here.
+    # 14 builds (seeds 0-1 x scalar/avx2/avx512, seed 2 x avx512; 1-2 threads;
+    # benchmarks/trained_map_margins.py "coarse"): landmarks
+    # 1.37-4.07 cm / 0.27-0.84 deg, Gaussians 5.19-12.87 cm, landmarks / Gaussians
+    # 0.16-0.45; limits 12 cm / 2.5 deg and 1.8. On this map each seed draws its own
+    # (the landmarks' gain is on the real scenes, README): this checks that the landmarks
+    # localize at the Gaussians' level, not that they beat them here.
     assert tl < 0.12 and rl < 2.5, (tl, rl)
     assert tl < 1.8 * tg, (tl, tg)
 

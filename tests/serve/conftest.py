@@ -25,11 +25,11 @@ def client(server):
 
 
 @pytest.fixture(scope="package")
-def good_queries(room_localizer, room_scene):
+def good_queries(room_localized, room_scene):
     """The scene's query frames that the localizer itself (no server) localizes with Base
     within 3 cm: the service is checked on those (a short-trained map may miss a few)."""
     from serve_helpers import base_localized_queries
 
-    good = base_localized_queries(room_localizer, room_scene, 0.03)
+    good = base_localized_queries(room_localized, room_scene, 0.03)
     assert len(good) >= 3, f"only {len(good)} of {len(room_scene.queries)} queries localize directly"
     return good

@@ -23,7 +23,10 @@ def test_localize_returns_the_true_pose(client, good_queries):
         q = np.array(body["qvec"])
         assert abs(np.linalg.norm(q) - 1) < 1e-6 and q[0] >= 0 and len(body["tvec"]) == 3
         dt, dr = response_errors(body, f.R, f.t)
-        assert dt < 0.03 and dr < 0.6, (f.name, dt, dr)  # Base on the session map: ~1 cm / 0.16 deg
+        # Base: under 3 cm by the choice of queries, 0.16-0.27 deg at most (10 of the 14
+        # builds of the comments below) and 36-165 inliers at fewest (12 of them;
+        # benchmarks/trained_map_margins.py "served_base"); limits 0.6 deg, 20 inliers
+        assert dt < 0.03 and dr < 0.6, (f.name, dt, dr)
         assert body["num_inliers"] >= 20
         assert {"features", "matching", "pnp", "render", "refine", "total", "decode", "queue", "server"} <= \
             set(body["timing_s"])
@@ -31,7 +34,9 @@ def test_localize_returns_the_true_pose(client, good_queries):
 
 def test_jpeg_and_variants(client, good_queries):
     f = good_queries[1]
-    # rotation limits: 0.6 deg per 3 cm of the translation limit, as Base above
+    # 14 builds (seeds 0-1 x scalar/avx2/avx512, seed 2 x avx512; 1-2 threads;
+    # benchmarks/trained_map_margins.py "jpeg"): Coarse 0.45-8.63 cm /
+    # 0.10-1.92 deg, Fine 0.45-1.40 cm / 0.09-0.26 deg
     for variant, tol, tol_deg in (("coarse", 0.15, 3.0), ("fine", 0.03, 0.6)):
         files, data = form(f, fmt="JPEG", variant=variant)
         files["image"] = ("q.jpg", encode(f.load_image(), "JPEG", quality=95), "image/jpeg")
@@ -53,7 +58,9 @@ def test_prior_is_refined(client, good_queries):
     assert body["localized"], body
     assert body["timing_s"]["features"] == 0.0  # no keypoints: the prior replaced Coarse
     dt, dr = response_errors(body, f.R, f.t)
-    assert dt < 0.025 and dr < 0.6, (dt, dr)  # from 6.2 cm / 1.7 deg off
+    # from 6.2 cm / 1.7 deg off: 0.30-0.75 cm / 0.05-0.13 deg (12 of the 14 builds,
+    # benchmarks/trained_map_margins.py "served_base"); limits 2.5 cm / 0.6 deg
+    assert dt < 0.025 and dr < 0.6, (dt, dr)
 
 
 def test_not_localized_is_200_with_a_reason(client, room_scene):

@@ -15,9 +15,8 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.skipif(not GSPLATLOC.is_file(), reason="the gsplatloc command is not installed beside this Python")
-def test_make_scene_command_new_and_existing_folder(tmp_path: Path):
-    out = tmp_path / "new" / "room"
-    done = _run(str(out))
+def test_make_scene_command_new_and_existing_folder(made_scene):
+    done, out = made_scene  # `gsplatloc make-scene OUT --seed 3` into a new folder (the session's run)
     assert done.returncode == 0, done.stderr
     assert (out / "scene.json").is_file() and (out / "sparse" / "0").is_dir()
     assert "wrote" in done.stdout and str(out) in done.stdout

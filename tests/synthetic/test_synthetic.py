@@ -25,17 +25,29 @@ def tiny_scene(tmp_path_factory) -> Path:
     return make_scene(tmp_path_factory.mktemp("gen") / "room", seed=0, **TINY)
 
 
+class _Faces(dict):
+    """{frame name: (face ids, edge mask)} of a generated scene, each frame re-rendered on
+    first use only (the tests read the faces of a few frames), and checked to be the frame
+    that ``generate`` rendered."""
+
+    def __init__(self, g):
+        super().__init__()
+        self.g = g
+        self.frames = {f.name: f for f in g.mapping + g.queries}
+
+    def __missing__(self, name: str):
+        f, g = self.frames[name], self.g
+        rgb, depth, face, edge = render_view(g.room, f.R, f.t, f.camera, return_faces=True)
+        assert np.array_equal(rgb, g.images[name]) and np.array_equal(depth, g.depths[name])
+        self[name] = (face, edge)
+        return self[name]
+
+
 @pytest.fixture(scope="module")
 def gen320():
-    """In memory, 320x240, with the face ids of every frame (for masks)."""
+    """In memory, 320x240, with the face ids of the frames (for masks)."""
     g = generate(3, width=320, height=240, num_mapping=16, num_query=5)
-    cam = g.mapping[0].camera
-    faces = {}
-    for f in g.mapping + g.queries:
-        rgb, depth, face, edge = render_view(g.room, f.R, f.t, cam, return_faces=True)
-        assert np.array_equal(rgb, g.images[f.name]) and np.array_equal(depth, g.depths[f.name])
-        faces[f.name] = (face, edge)
-    return g, faces
+    return g, _Faces(g)
 
 
 def _read_rgb(path: Path) -> np.ndarray:
