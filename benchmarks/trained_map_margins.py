@@ -193,7 +193,7 @@ def session_walk(loc, scene) -> dict:
         for img, R, t in frames:
             b = post(c, img)
             modes.append(b["session"]["mode"])
-            ncc.append([b["session"].get("track_ncc"), b["session"].get("track_threshold")])
+            ncc.append([b["session"].get("track_confidence"), b["session"].get("track_threshold")])
             errs.append(response_errors(b, R, t) if b["localized"] else (float("inf"), float("inf")))
         after = []
         if jump is not None:
@@ -202,7 +202,7 @@ def session_walk(loc, scene) -> dict:
                 after.append(list(response_errors(b, jump.R, jump.t)) if b["localized"] else [float("inf")] * 2)
     return {"good_queries": len(good), "modes": modes, "median_m": _median(errs, 0), "median_deg": _median(errs, 1),
             "worst_m": max(e[0] for e in errs), "worst_deg": max(e[1] for e in errs),
-            "per_frame": [[round(a, 4), round(b, 3)] for a, b in errs], "track_ncc_threshold": ncc,
+            "per_frame": [[round(a, 4), round(b, 3)] for a, b in errs], "track_confidence_threshold": ncc,
             "jump_relocalized": after[:1], "jump_tracked": after[1:]}
 
 

@@ -114,6 +114,8 @@ class Client:
             data["qvec"] = ",".join(f"{v:.17g}" for v in q.reshape(-1))
             data["tvec"] = ",".join(f"{v:.17g}" for v in t.reshape(-1))
         headers = {"X-Request-ID": request_id} if request_id else {}
+        if session is not None:  # Ray Serve routes a session's frames to one replica by this header
+            headers["serve_multiplexed_model_id"] = session
         return self._check(self._http.post("/v1/localize", files={"image": _image_part(image)}, data=data,
                                            headers=headers))
 

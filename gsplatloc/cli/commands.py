@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import Optional
 from pathlib import Path
 
-from ..errors import GsplatlocError
-from ..util import atomic_write_text, check_writable
+from ..util import check_writable
 
 
 def _train_config(args: argparse.Namespace, scene_defaults: bool = True):
@@ -37,7 +37,7 @@ def cmd_make_scene(args: argparse.Namespace) -> int:
     check_output_folder(Path(args.out), args.overwrite, "pass --overwrite or choose another folder")
     check_writable(Path(args.out) / "scene.json", "scene folder")  # makes the folder: make_scene takes an empty one
     t = time.time()
-    out = make_scene(args.out, seed=args.seed, overwrite=args.overwrite)
+    out = make_scene(args.out, seed=args.seed, overwrite=args.overwrite, textures=args.textures)
     from ..data import load_scene
 
     print(f"wrote {load_scene(out).summary()} to {out} in {time.time() - t:.1f} s")
@@ -68,13 +68,14 @@ def cmd_build_map(args: argparse.Namespace) -> int:
     return 0
 
 
-def _localizer(map_path: Path, device: str):
-    from ..localize import Localizer
+def _localizer(map_path: Path, device: str, min_confidence: Optional[float] = None):
+    from ..localize import Localizer, LocalizerConfig
     from ..mapping import GaussianMap
     from ..util import resolve_device
 
     dev = resolve_device(device)
-    return Localizer(GaussianMap.load(map_path, device=dev), device=dev)
+    cfg = LocalizerConfig() if min_confidence is None else LocalizerConfig(min_confidence=min_confidence)
+    return Localizer(GaussianMap.load(map_path, device=dev), device=dev, config=cfg)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -85,9 +86,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.out is not None:
         check_writable(args.out, "report")
     scene = load_scene(args.scene, format=args.format)
-    loc = _localizer(args.map, args.device)
     variants = VARIANTS if args.variant == "all" else (args.variant,)
-    report = evaluate(loc, scene, variants, map_path=str(args.map))
+    if getattr(args, "ray", None):
+        from ..distributed.jobs import evaluate_on_ray
+
+        report = evaluate_on_ray(args, scene, variants)
+    else:
+        report = evaluate(_localizer(args.map, args.device, args.min_confidence), scene, variants,
+                          map_path=str(args.map))
     print(format_table(report))
     if args.out is not None:
         write_json(report, args.out)
@@ -117,36 +123,38 @@ def _query_inputs(args: argparse.Namespace):
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
-    from tqdm.auto import tqdm
+    from ..localize.batch import confidence_path, split_results, unlocalized_path, write_confidences, write_poses
 
     out = Path(args.out)
-    fail_path = out.with_name(out.stem + ".unlocalized.txt")
     check_writable(out, "poses file")  # a run over 1000 images must not fail at its end
-    check_writable(fail_path, "list of unlocalized queries")
-    items = _query_inputs(args)
-    loc = _localizer(args.map, args.device)
-    lines, failed = [], []
-    for name, load, get_K in tqdm(items, desc="localizing", dynamic_ncols=True):
-        try:
-            img = load()
-            K = get_K()
-            res = loc.localize(img, K, variant=args.variant, name=name)
-        except GsplatlocError as e:
-            failed.append((name, str(e)))
-            continue
-        if res.localized:
-            lines.append(res.pose_line())
-        else:
-            failed.append((name, res.reason))
-    atomic_write_text(out, "".join(f"{ln}\n" for ln in lines))
-    if failed:
-        atomic_write_text(fail_path, "# queries that were NOT localized: name reason\n"
-                             + "".join(f"{n} {r}\n" for n, r in failed))
-    elif fail_path.exists():
-        fail_path.unlink()
-    print(f"{len(lines)}/{len(items)} localized ({args.variant}) -> {out}"
+    check_writable(unlocalized_path(out), "list of unlocalized queries")
+    check_writable(confidence_path(out), "confidence file")
+    if getattr(args, "ray", None):
+        from ..distributed.jobs import localize_on_ray
+
+        lines, failed, total, results = localize_on_ray(args, _query_inputs)
+        write_confidences(out, results, keep_existing=True)  # a re-run keeps the skipped queries' lines
+    else:
+        items = _query_inputs(args)
+        results = _localize_here(args, items)
+        lines, failed = split_results(results)
+        write_confidences(out, results)
+        total = len(items)
+    fail_path = write_poses(out, lines, failed)
+    print(f"{len(lines)}/{total} localized ({args.variant}) -> {out}"
           + (f"; {len(failed)} not localized -> {fail_path}" if failed else ""))
-    return 0 if lines or not items else 1
+    return 0 if lines or not total else 1
+
+
+def _localize_here(args: argparse.Namespace, items) -> list:
+    """The results of ``items`` (name, load, get_K) in this process, in their order."""
+    from tqdm.auto import tqdm
+
+    from ..localize.batch import localize_query
+
+    loc = _localizer(args.map, args.device, args.min_confidence)
+    with tqdm(items, desc="localizing", dynamic_ncols=True) as bar:  # closed before an error is printed
+        return [localize_query(loc, name, load, get_K, args.variant) for name, load, get_K in bar]
 
 
 def cmd_sfm(args: argparse.Namespace) -> int:
@@ -221,6 +229,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     cfg = ServeConfig(host=args.host, port=args.port, variant=args.variant, device=args.device,
                       max_queue=args.max_queue, max_image_mb=args.max_image_mb, request_timeout_s=args.timeout,
-                      session_ttl_s=args.session_ttl)
+                      session_ttl_s=args.session_ttl, min_confidence=args.min_confidence)
+    if getattr(args, "ray", None):
+        from ..distributed import require_ray
+
+        require_ray(serve=True)
+        from ..distributed.serve_ray import run_on_ray
+
+        run_on_ray(Path(args.map), cfg, args.ray, args.replicas, args.autoscale, args.threads_per_replica)
+        return 0
     run_server(Path(args.map), cfg)
     return 0

@@ -4,9 +4,11 @@
     gsplatloc localize MAP SCENE|IMAGE... [--variant coarse|base|fine] [--intrinsics fx,fy,cx,cy] --out POSES.txt
     gsplatloc evaluate MAP SCENE [--variant coarse|base|fine|all] [--out REPORT.json]
     gsplatloc demo [--out DIR] [--scene SCENE]
-    gsplatloc make-scene OUT [--seed N]
+    gsplatloc make-scene OUT [--seed N] [--textures A|B]
     gsplatloc sfm PHOTOS_DIR|VIDEO --out SCENE
     gsplatloc serve MAP [--host H] [--port P] [--variant V] [--max-queue N] [--max-image-mb M]
+    gsplatloc localize|evaluate ... --ray local|ADDRESS [--workers N] [--threads-per-worker T]
+    gsplatloc serve MAP --ray [ADDRESS] [--replicas N | --autoscale MIN:MAX] [--threads-per-replica T]
     gsplatloc view MAP [--scene SCENE] [--poses [VARIANT=]POSES.txt] [--report REPORT.json] [--port 8080]
 
 Bad input prints one line ``error: ...`` and exits with status 2.
@@ -33,6 +35,29 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _autoscale(text: str) -> tuple[int, int]:
+    lo, sep, hi = text.partition(":")
+    try:
+        lo_i, hi_i = int(lo), int(hi)
+    except ValueError:
+        lo_i = hi_i = -1
+    if not sep or lo_i < 0 or hi_i < max(lo_i, 1):
+        raise argparse.ArgumentTypeError(f"expected MIN:MAX with 0 <= MIN <= MAX and MAX >= 1, got {text!r}")
+    return lo_i, hi_i
+
+
+def _add_ray_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("on a Ray cluster (extra gsplatloc[ray]; docs/cli.md, On a Ray cluster)")
+    g.add_argument("--ray", default=None, metavar="local|ADDRESS",
+                   help="run on Ray: 'local' starts a cluster on this machine; else ray.init's address "
+                        "(auto, ray://HOST:10001)")
+    g.add_argument("--workers", type=_positive_int, default=None,
+                   help="localizer actors (default: the cluster's CPUs / --threads-per-worker)")
+    g.add_argument("--threads-per-worker", type=_positive_int, default=None,
+                   help="torch / OpenMP threads and CPUs of each actor (default: the cluster's CPUs / --workers, "
+                        "else 1)")
+
+
 def _add_scene_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", default=None,
                    help="scene layout (default: auto-detect): colmap, 7scenes, cambridge, tum, nerf, images")
@@ -52,6 +77,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_view(sub)
     _add_serve(sub)
     return parser
+
+
+def _unit_float(text: str) -> float:
+    """A number in [0, 1] (argparse type)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text}")
+    return v
 
 
 def _add_build_map(sub) -> None:
@@ -91,7 +127,11 @@ def _add_localize(sub) -> None:
     p.add_argument("--exif", action="store_true", help="take the focal length from EXIF (approximate)")
     p.add_argument("--out", type=Path, required=True, help="poses file: name qw qx qy qz tx ty tz (world-to-camera)")
     p.add_argument("--device", default="auto")
+    p.add_argument("--min-confidence", type=_unit_float, default=None, metavar="C",
+                   help="a pose counts as localized when its confidence (0..1) is at least C "
+                        "(default: the localizer's, docs/api.md#confidence)")
     _add_scene_options(p)
+    _add_ray_options(p)
 
 
 def _add_evaluate(sub) -> None:
@@ -101,7 +141,11 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--variant", choices=VARIANTS + ("all",), default="all")
     p.add_argument("--out", type=Path, default=None, help="report JSON (docs/report.md)")
     p.add_argument("--device", default="auto")
+    p.add_argument("--min-confidence", type=_unit_float, default=None, metavar="C",
+                   help="a pose counts as localized when its confidence (0..1) is at least C "
+                        "(default: the localizer's, docs/api.md#confidence)")
     _add_scene_options(p)
+    _add_ray_options(p)
 
 
 def _add_demo(sub) -> None:
@@ -118,6 +162,8 @@ def _add_make_scene(sub) -> None:
     p = sub.add_parser("make-scene", help="write the generated photo-textured room as a canonical scene")
     p.add_argument("out", type=Path)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--textures", choices=("A", "B"), default="A",
+                   help="photo texture set: A (the default room) or B (no photo in common with A)")
     p.add_argument("--overwrite", action="store_true")
 
 
@@ -162,6 +208,18 @@ def _add_serve(sub) -> None:
     p.add_argument("--max-image-mb", type=float, default=20.0, help="larger uploads are refused (413)")
     p.add_argument("--timeout", type=float, default=30.0, help="per-request time limit in seconds (504)")
     p.add_argument("--session-ttl", type=float, default=60.0, help="seconds a tracking session lives unseen")
+    p.add_argument("--min-confidence", type=_unit_float, default=None, metavar="C",
+                   help="a pose counts as localized when its confidence (0..1) is at least C "
+                        "(default: the localizer's, docs/api.md#confidence)")
+    g = p.add_argument_group("on Ray Serve (extra gsplatloc[ray]; docs/service.md#scaling-out)")
+    g.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="serve with Ray Serve replicas; ADDRESS as ray.init takes it (default: a local cluster)")
+    scale = g.add_mutually_exclusive_group()
+    scale.add_argument("--replicas", type=_positive_int, default=None, help="fixed number of replicas (default 1)")
+    scale.add_argument("--autoscale", type=_autoscale, default=None, metavar="MIN:MAX",
+                       help="Serve's autoscaling between MIN and MAX replicas")
+    g.add_argument("--threads-per-replica", type=_positive_int, default=None,
+                   help="torch threads and CPUs of each replica (default: the cluster's CPUs / replicas)")
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -26,17 +26,24 @@ def run_queries(localizer: Localizer, frames, variants: Sequence[str], progress:
     """
     results: dict[str, list[LocalizationResult]] = {v: [] for v in variants}
     for f in tqdm(frames, desc="localizing", disable=not progress, dynamic_ncols=True):
-        try:
-            img = f.load_image()
-            out = localizer.localize_variants(img, f.camera.K, variants, name=f.name, record=record)
-        except GsplatlocError as e:
-            out = {v: LocalizationResult(f.name, False, None, None, 0, {k: 0.0 for k in STAGES},
-                                         {"reason": str(e)}, str(e)) for v in variants}
-            if progress:
-                tqdm.write(f"{f.name}: failed ({e})")
+        out = frame_results(localizer, f, variants, record)
+        first = out[variants[0]]
+        if progress and first.diagnostics.get("load_error"):
+            tqdm.write(f"{f.name}: failed ({first.reason})")
         for v in variants:
             results[v].append(out[v])
     return results
+
+
+def frame_results(localizer: Localizer, frame, variants: Sequence[str], record: bool = False
+                  ) -> dict[str, LocalizationResult]:
+    """{variant: result} of one query frame; an unreadable image is a failed result per variant."""
+    try:
+        img = frame.load_image()
+        return localizer.localize_variants(img, frame.camera.K, variants, name=frame.name, record=record)
+    except GsplatlocError as e:
+        return {v: LocalizationResult(frame.name, False, None, None, 0, {k: 0.0 for k in STAGES},
+                                      {"reason": str(e), "load_error": True}, str(e)) for v in variants}
 
 
 def variant_report(frames, results: list[LocalizationResult], units_to_cm: float = 100.0) -> dict:
@@ -49,7 +56,7 @@ def variant_report(frames, results: list[LocalizationResult], units_to_cm: float
         tr.append(tcm)
         rot.append(dr)
         per_query.append({"name": r.name, "translation_cm": tcm, "rotation_deg": dr, "localized": bool(r.localized),
-                          "num_inliers": int(r.num_inliers), "time_s": float(r.timing.get("total", 0.0)),
+                          "num_inliers": int(r.num_inliers), "confidence": float(r.confidence), "time_s": float(r.timing.get("total", 0.0)),
                           **({"reason": r.reason} if r.reason else {})})
     s = summarize(tr, rot)
     timing = {k: median([r.timing.get(k, 0.0) for r in results]) if results else math.nan for k in STAGES}
@@ -71,13 +78,18 @@ def evaluate(localizer: Localizer, scene, variants: Iterable[str] = VARIANTS, ma
     if not scene.queries:
         raise GsplatlocError(f"{scene.root}: the scene has no query frames (test.txt) to evaluate")
     results = run_queries(localizer, scene.queries, variants, progress, record)
-    report = {
+    report = build_report(scene, results, map_path, str(localizer.device))
+    return (report, results) if return_results else report
+
+
+def build_report(scene, results: dict[str, list[LocalizationResult]], map_path: str, device: str) -> dict:
+    """The report dict of ``results`` ({variant: a result per query frame, in order})."""
+    return {
         "scene": scene.name,
         "map": str(map_path),
-        "device": str(localizer.device),
-        "variants": {v: variant_report(scene.queries, results[v]) for v in variants},
+        "device": device,
+        "variants": {v: variant_report(scene.queries, rs) for v, rs in results.items()},
     }
-    return (report, results) if return_results else report
 
 
 def format_table(report: dict) -> str:

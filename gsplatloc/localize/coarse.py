@@ -10,6 +10,7 @@ from typing import Optional
 import numpy as np
 
 from ..errors import GsplatlocError
+from .confidence import Matches
 from .matching import match_descriptors, normalize_features
 from .pnp import PnPConfig, PnPResult, pixel_scale, reprojection_sigma, solve_pnp
 from .result import StageTimer
@@ -69,6 +70,7 @@ class CoarseStage:
         diag["num_matches"] = len(p2)
         res, pnp_cfg = self._coarse_pnp_solve(p2, p3, K, width, height, diag)
         timer.add("pnp", t0)
+        diag["matches"] = Matches(p2, p3, pnp_cfg.max_reproj_error * pixel_scale(width, height))
         ncc = None
         if res.success and image is not None and self.config.verify_ncc is not None:
             ncc, res = self._best_hypothesis(res, pnp_cfg, p2, p3, K, width, height, timer, diag, image)

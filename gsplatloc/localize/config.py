@@ -21,6 +21,8 @@ class LocalizerConfig:
     """PnP-RANSAC of Coarse (and the base of Fine's)."""
     verify_ncc: Optional[float] = 0.5
     """Smallest NCC of the query and a render at the Coarse pose to accept it (None: no verification)."""
+    min_confidence: float = 0.4
+    """A pose is returned as localized only when its confidence (0..1) is at least this."""
     coarse_targets: Literal["auto", "landmarks", "gaussians"] = "auto"
     """What Coarse matches: the map's landmarks ("auto": when it has them) or the Gaussians' features (the paper)."""
     roll_search: bool = True
@@ -44,6 +46,8 @@ class LocalizerConfig:
         check_config(self, integers=("top_k", "max_side", "fine_iterations", "warp_max_side"),
                      positive=("top_k", "max_side", "warp_max_side"), nonnegative=("fine_iterations",),
                      unit=("ratio",))
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ConfigError(f"LocalizerConfig.min_confidence = {self.min_confidence}: must be in [0, 1]")
         if self.verify_ncc is not None and not -1.0 <= self.verify_ncc <= 1.0:
             raise ConfigError(f"LocalizerConfig.verify_ncc = {self.verify_ncc}: must be in [-1, 1] or None")
         from ..render.rasterize import BACKENDS

@@ -28,8 +28,10 @@ from ..mapping.gaussians import GaussianMap
 from ..util import resolve_device
 from ..util.constants import REFERENCE_SIDE_PX
 from .coarse import CoarseStage
+from .confidence import Matches, confidence, low_confidence_reason, pose_signals
 from .config import LocalizerConfig
 from .fine import FINE_TOP_K, FineStage
+from .pnp import pixel_scale
 from .refine import MIN_QUERY_SIDE, WarpStage
 from .result import LocalizationResult, StageTimer
 from .verify import Verification, scaled_size
@@ -127,7 +129,8 @@ class Localizer(CoarseStage, FineStage, WarpStage, Verification):
         """Localize an RGB uint8 image [H,W,3] with intrinsics K [3,3] (COLMAP convention).
 
         Returns a :class:`LocalizationResult`; ``localized=False`` (with ``reason``) when
-        the query has too few features or PnP inliers -- never a made-up pose.
+        the query has too few features or PnP inliers, or its pose's confidence is below
+        ``min_confidence`` -- never a made-up pose.
         """
         return self.localize_variants(image, K, (variant,), prior, name, record)[variant]
 
@@ -241,8 +244,39 @@ class Localizer(CoarseStage, FineStage, WarpStage, Verification):
         if v == "fine" and self.config.fine_mean_with_base and matched:
             base, (R, t) = self._fine_mean(query, (R, t), start, q.K, W, H, tv, d)
             d["fine_base_pose"] = q.unroll(*base)
-        tv.t["total"] = shared_elapsed + (time.perf_counter() - t_v)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            tv.t["total"] = shared_elapsed + (time.perf_counter() - t_v)
             return LocalizationResult(name, False, None, None, n, tv.t, d, "non-finite pose")
+        conf = self._score(q, R, t, d, tv)
+        tv.t["total"] = shared_elapsed + (time.perf_counter() - t_v)
+        thr = self.config.min_confidence
+        if conf < thr:
+            d["reason"] = low_confidence_reason(conf, thr)
+            return LocalizationResult(name, False, None, None, n, tv.t, d, d["reason"], conf)
         R, t = q.unroll(R, t)
-        return LocalizationResult(name, True, R, t, n, tv.t, d)
+        return LocalizationResult(name, True, R, t, n, tv.t, d, confidence=conf)
+
+    def _score(self, q: _Query, R: np.ndarray, t: np.ndarray, d: dict, timer: StageTimer) -> float:
+        """Confidence of the pose (R, t) in the (possibly turned) query's frame; its signals
+        go to ``d["confidence_signals"]``."""
+        t0 = time.perf_counter()
+        sig = pose_signals(self, q.image, q.K, R, t, timer, d.get("matches"))
+        d["confidence_signals"] = sig
+        conf = confidence(sig)
+        d["confidence_s"] = time.perf_counter() - t0
+        return conf
+
+    def score_pose(self, image: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                   matches: Optional[Matches] = None) -> tuple[float, dict]:
+        """(confidence, signals) of a pose (R [3,3], t [3] world-to-camera) for an RGB uint8
+        query [H,W,3] with K [3,3], scored as if the localizer had returned it: against
+        ``matches`` (a result's ``diagnostics["matches"]``) or the query's own Coarse matches."""
+        image, K, _ = self._prepare(image, K, self.config.max_side)
+        timer = StageTimer(self.device)
+        if matches is None:
+            kp = self.extractor.keypoints(image_to_tensor(image, self.device), self.config.top_k)
+            p2, p3 = self.correspondences(kp)
+            H, W = image.shape[:2]
+            matches = Matches(p2, p3, self._coarse_pnp.max_reproj_error * pixel_scale(W, H))
+        sig = pose_signals(self, image, K, np.asarray(R, np.float64), np.asarray(t, np.float64), timer, matches)
+        return confidence(sig), sig

@@ -16,7 +16,8 @@ STAGES = ("features", "matching", "pnp", "render", "refine", "total")
 
 @dataclass
 class LocalizationResult:
-    """Outcome for one query. ``R`` [3,3], ``t`` [3] world-to-camera, None if not localized."""
+    """Outcome for one query. ``R`` [3,3], ``t`` [3] world-to-camera, None if not localized;
+    ``confidence`` in [0, 1] on every result (gsplatloc.localize.confidence)."""
 
     name: str
     localized: bool
@@ -26,6 +27,8 @@ class LocalizationResult:
     timing: dict
     diagnostics: dict = field(default_factory=dict)
     reason: str = ""
+    confidence: float = 0.0
+    """Probability in [0, 1] that the pose is right (0.0 where no pose was solved)."""
 
     @property
     def qvec(self) -> np.ndarray:

@@ -46,6 +46,11 @@ class Verification:
     def verify(self, image: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, timer: StageTimer) -> float:
         """Zero-mean NCC between the grey query (RGB uint8 [H,W,3], K [3,3]) and a grey
         render at (R, t) at :data:`VERIFY_SCALE`; -1 when too few pixels take part."""
+        return self.verify_scales(image, R, t, K, timer)[0]
+
+    def verify_scales(self, image: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+                      timer: StageTimer) -> tuple[float, float]:
+        """(NCC at :data:`VERIFY_SCALE`, NCC at half of it) from one render, as :meth:`verify`."""
         import cv2
 
         t0 = time.perf_counter()
@@ -58,8 +63,16 @@ class Verification:
         # only where the render covers the view AND the query has content: a blank part of
         # the query (a grey-filled partial decode, a lens cap) must not take part at all
         valid = (out.alpha.cpu() > 0.5) & query_content_mask(q)
-        if int(valid.sum()) < MIN_VALID_PIXELS:
-            return -1.0
-        a = q[valid] - q[valid].mean()
-        b = r[valid] - r[valid].mean()
-        return float((a * b).sum() / ((a * a).sum() * (b * b).sum()).clamp_min(1e-12).sqrt())
+        full = _ncc(q, r, valid)
+        half = _ncc(*(F.avg_pool2d(x[None, None].float(), 2)[0, 0] for x in (q, r)),
+                    F.avg_pool2d(valid[None, None].float(), 2)[0, 0] > 0.99, MIN_VALID_PIXELS // 4)
+        return full, half
+
+
+def _ncc(q: torch.Tensor, r: torch.Tensor, valid: torch.Tensor, min_pixels: int = MIN_VALID_PIXELS) -> float:
+    """Zero-mean NCC of q and r [h,w] over the ``valid`` [h,w] pixels; -1 below ``min_pixels``."""
+    if int(valid.sum()) < min_pixels:
+        return -1.0
+    a = q[valid] - q[valid].mean()
+    b = r[valid] - r[valid].mean()
+    return float((a * b).sum() / ((a * a).sum() * (b * b).sum()).clamp_min(1e-12).sqrt())

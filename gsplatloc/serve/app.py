@@ -6,6 +6,8 @@ of a request; the routes are thin functions over it, added by ``_add_*_routes``.
 from __future__ import annotations
 
 import asyncio
+import copy
+import dataclasses
 import hashlib
 import json
 import logging
@@ -44,6 +46,7 @@ class LocalizeResponse(BaseModel):
     tvec: Optional[list[float]] = Field(None, description="world-to-camera translation: x_cam = R X + t")
     center: Optional[list[float]] = Field(None, description="camera centre C = -R^T t, scene units")
     num_inliers: int
+    confidence: float = Field(description="probability in [0, 1] that the pose is right (0 when none was solved)")
     timing_s: dict[str, float]
     reason: Optional[str] = Field(None, description="why the image was not localized")
     map: str
@@ -59,6 +62,16 @@ class ErrorResponse(BaseModel):
 
 # ---------------------------------------------------------------------- set-up
 def _load(localizer_or_map, config: ServeConfig):
+    """(localizer, map folder or None), with ``config.min_confidence`` applied (to a copy of
+    a given localizer: its other users keep theirs)."""
+    loc, path = _load_localizer(localizer_or_map, config)
+    if config.min_confidence is not None and loc.config.min_confidence != config.min_confidence:
+        loc = copy.copy(loc)
+        loc.config = dataclasses.replace(loc.config, min_confidence=float(config.min_confidence))
+    return loc, path
+
+
+def _load_localizer(localizer_or_map, config: ServeConfig):
     from ..localize import Localizer
     from ..mapping import GaussianMap
     from ..util import resolve_device
@@ -135,7 +148,7 @@ class _Service:
         self.loc, self.config = loc, config
         self.info = map_info(loc, path, config)
         self.sessions = SessionStore(config.session_ttl_s, config.max_sessions, clock=clock)
-        self.worker = LocalizerWorker(loc, config.max_queue, self.sessions, config.track_ncc, config.torch_threads,
+        self.worker = LocalizerWorker(loc, config.max_queue, self.sessions, config.torch_threads,
                                       config.warmup)
         self.metrics = Metrics(lambda: self.worker.depth, lambda: len(self.sessions),
                                lambda: 1.0 if self.worker.busy else 0.0)
@@ -258,6 +271,7 @@ class _Service:
             "tvec": finite_list(res.t) if res.localized else None,
             "center": finite_list(res.center) if res.localized else None,
             "num_inliers": int(res.num_inliers),
+            "confidence": float(res.confidence),
             "timing_s": {k: round(x, 6) for k, x in timing.items()},
             "reason": None if res.localized else (res.reason or "not localized"),
             "map": self.info["name"],

@@ -20,7 +20,7 @@ class ServeConfig:
     retry_after_s: Optional[int] = None  # Retry-After of a 503; None: estimated from the queue and service time
     session_ttl_s: float = 60.0  # a session not seen for this long is forgotten
     max_sessions: int = 1000  # the least recently seen session is dropped beyond this
-    track_ncc: Optional[float] = None  # a tracked pose is kept if its verification NCC >= this (None: the localizer's verify_ncc, else 0.5)
+    min_confidence: Optional[float] = None  # answers (and sessions' tracked poses) need this confidence at least (None: the localizer's)
     torch_threads: Optional[int] = None  # torch.set_num_threads in the worker; None: the CPUs this process may use (affinity, cgroup quota); 0: leave as is
     warmup: bool = True  # one tiny localization at start-up (compiles / loads kernels before the first request)
     map_name: Optional[str] = None  # the name responses report; None: the map folder's name, else map.json's scene
@@ -31,8 +31,8 @@ class ServeConfig:
                      positive=("max_queue", "max_image_mb", "max_image_pixels", "request_timeout_s", "retry_after_s",
                                "session_ttl_s", "max_sessions"),
                      nonnegative=("port", "torch_threads"))
-        if self.track_ncc is not None and not -1.0 <= float(self.track_ncc) <= 1.0:
-            raise ConfigError(f"ServeConfig.track_ncc = {self.track_ncc!r}: must be in [-1, 1] or None")
+        if self.min_confidence is not None and not 0.0 <= float(self.min_confidence) <= 1.0:
+            raise ConfigError(f"ServeConfig.min_confidence = {self.min_confidence!r}: must be in [0, 1] or None")
 
     @property
     def max_body_bytes(self) -> int:

@@ -5,10 +5,10 @@ A request with a ``session`` id is one frame of that session's camera:
 * the session's last two poses give a **constant-velocity prediction** (per frame, not
   per second: ``T_pred = (T_1 T_0^-1) T_1`` for world-to-camera 4x4 poses ``T_0, T_1``;
   one pose: that pose), the **prior**;
-* **Base** refines the prior (no keypoints, no Coarse: the warp only), and the photometric
-  check (:meth:`Localizer.verify`, NCC of the query and a render at the refined pose)
-  decides: NCC >= the threshold (the larger of the localizer's ``verify_ncc`` and the
-  session's reference NCC - ``TRACK_NCC_DROP``) -> ``mode = "tracked"``;
+* **Base** refines the prior (no keypoints, no Coarse: the warp only), and the result's
+  confidence (gsplatloc.localize.confidence: photometric signals without Coarse's matches)
+  decides: confidence >= the threshold (the larger of the localizer's ``min_confidence``
+  and the session's reference confidence - ``TRACK_CONFIDENCE_DROP``) -> ``mode = "tracked"``;
 * below it the track is lost and the frame is **relocalized** from scratch (Coarse + the
   request's variant); the velocity history restarts from that pose, unless the new pose
   is within one frame's plausible motion of the last one (``MAX_STEP_*``: the refinement
@@ -30,14 +30,12 @@ from typing import Callable, Optional
 
 import numpy as np
 
-#: threshold of the tracking check when neither ServeConfig.track_ncc nor the localizer's verify_ncc is set
-DEFAULT_TRACK_NCC = 0.5
 #: a relocalized pose at most this far (x the map's extent) and this many degrees from the
 #: last pose keeps the velocity history (the track was lost, the camera did not jump)
 MAX_STEP_EXTENT, MAX_STEP_DEG = 0.1, 10.0
-#: a tracked pose must also score at least the session's reference NCC (the best since
-#: its last relocalization) minus this: a drifting pose can still pass the fixed threshold
-TRACK_NCC_DROP = 0.15
+#: a tracked pose must also score at least the session's reference confidence (the best
+#: since its last relocalization) minus this: a drifting pose can still pass the fixed threshold
+TRACK_CONFIDENCE_DROP = 0.15
 
 
 @dataclass
@@ -49,7 +47,7 @@ class Session:
     tracked: int = 0
     relocalized: int = 0
     poses: list = field(default_factory=list)  # the last two localized (R, t), oldest first
-    ref_ncc: Optional[float] = None  # best verification NCC since the last relocalization
+    ref_confidence: Optional[float] = None  # best confidence since the last relocalization
 
     def predict(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """Constant-velocity prediction of the next pose, or None without a pose."""
@@ -128,28 +126,13 @@ class SessionStore:
             return len(self._sessions)
 
 
-class _StageTimer:
-    """What :meth:`Localizer.verify` expects of its timer: ``add(key, t0)``, times in ``t``."""
-
-    def __init__(self):
-        self.t: dict = {}
-
-    def add(self, key: str, t0: float) -> float:
-        now = time.perf_counter()
-        self.t[key] = self.t.get(key, 0.0) + now - t0
-        return now
-
-
-def track_threshold(localizer, track_ncc: Optional[float]) -> float:
-    if track_ncc is not None:
-        return float(track_ncc)
-    v = getattr(getattr(localizer, "config", None), "verify_ncc", None)
-    return float(v) if v is not None else DEFAULT_TRACK_NCC
+def track_threshold(localizer) -> float:
+    """The confidence a tracked pose needs at least: the localizer's ``min_confidence``."""
+    return float(getattr(getattr(localizer, "config", None), "min_confidence", 0.0))
 
 
 def localize_frame(localizer, image: np.ndarray, K: np.ndarray, variant: str, prior=None,
-                   session: Optional[Session] = None, new_session: bool = False,
-                   track_ncc: Optional[float] = None, name: str = "query"):
+                   session: Optional[Session] = None, new_session: bool = False, name: str = "query"):
     """Localize one frame, tracking when ``session`` has a pose (see the module docstring).
 
     Returns (LocalizationResult, timing extras {stage: s}, session state dict or None).
@@ -169,22 +152,18 @@ def localize_frame(localizer, image: np.ndarray, K: np.ndarray, variant: str, pr
     if pred is not None:
         t0 = time.perf_counter()
         res = localizer.localize(image, K, variant="base", prior=pred, name=name)
-        thr = track_threshold(localizer, track_ncc)
-        if session.ref_ncc is not None:
-            thr = max(thr, session.ref_ncc - TRACK_NCC_DROP)
-        ncc = None
-        if res.localized:
-            timer = _StageTimer()
-            ncc = float(localizer.verify(image, res.R, res.t, K, timer))
-            extra["verify"] = timer.t.get("render", 0.0)
-        track_info = {"track_ncc": None if ncc is None else round(ncc, 4), "track_threshold": round(thr, 4)}
-        if res.localized and ncc >= thr:
+        thr = track_threshold(localizer)
+        if session.ref_confidence is not None:
+            thr = max(thr, session.ref_confidence - TRACK_CONFIDENCE_DROP)
+        conf = float(res.confidence)
+        track_info = {"track_confidence": round(conf, 4), "track_threshold": round(thr, 4)}
+        if res.localized and conf >= thr:
             session.tracked += 1
-            session.ref_ncc = max(session.ref_ncc or ncc, ncc)
+            session.ref_confidence = max(session.ref_confidence or conf, conf)
             _update(session, res, restart=False)
             return res, extra, session.state("tracked", new_session, **track_info)
         extra = {"tracking": time.perf_counter() - t0}  # the failed attempt, before relocalizing
-        relocalize_reason = (f"tracking failed verification (NCC {ncc:.2f} < {thr:g})" if res.localized
+        relocalize_reason = (f"tracking failed: confidence {conf:.2f} < {thr:.2f}" if res.localized or conf > 0
                              else f"tracking failed ({res.reason})")
     res = localizer.localize(image, K, variant=variant, name=name)
     session.relocalized += 1
@@ -193,7 +172,7 @@ def localize_frame(localizer, image: np.ndarray, K: np.ndarray, variant: str, pr
     keep = bool(session.poses) and res.localized and _plausible_step(session.poses[-1], (res.R, res.t),
                                                                        getattr(localizer, "extent", None))
     _update(session, res, restart=not keep)
-    session.ref_ncc = res.diagnostics.get("verify_ncc") if res.localized else None  # Coarse's check
+    session.ref_confidence = float(res.confidence) if res.localized else None
     return res, extra, session.state("relocalized", new_session, relocalize_reason=relocalize_reason, **track_info)
 
 

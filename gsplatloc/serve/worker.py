@@ -52,11 +52,10 @@ class JobResult:
 
 
 class LocalizerWorker:
-    def __init__(self, localizer, max_queue: int, sessions: SessionStore, track_ncc: Optional[float] = None,
+    def __init__(self, localizer, max_queue: int, sessions: SessionStore,
                  torch_threads: Optional[int] = None, warmup: bool = True):
         self.localizer = localizer
         self.sessions = sessions
-        self.track_ncc = track_ncc
         self.torch_threads = torch_threads
         self.warmup = warmup
         self._q: "queue.Queue[Optional[Job]]" = queue.Queue(maxsize=max_queue)
@@ -130,7 +129,7 @@ class LocalizerWorker:
             try:
                 sess, new = (self.sessions.get(job.session) if job.session else (None, False))
                 res, extra, state = localize_frame(self.localizer, job.image, job.K, job.variant, job.prior,
-                                                   sess, new, self.track_ncc, name=job.id)
+                                                   sess, new, name=job.id)
                 if sess is not None:
                     self.sessions.touch(sess)
                 job.future.set_result(JobResult(job.id, res, extra, state, t0 - job.enqueued))

@@ -42,7 +42,7 @@ from ..data.scene import Camera, Frame
 from ..util.device import usable_cpus
 
 from .room import Room, make_room, render_view
-from .textures import TEXTURES
+from .textures import texture_credit, texture_set
 
 # --------------------------------------------------------------------------- trajectories
 
@@ -122,6 +122,8 @@ class SyntheticConfig:
     voxel: float = 0.06  # metres, voxel-downsampling of points3D (~27k points at the defaults)
     edge_samples: int = 3  # sub-pixel rays per side on face-boundary pixels
     workers: int = min(2, usable_cpus())  # render threads (output does not depend on it)
+    textures: str = "A"
+    """Photo texture set: "A" (the default room's) or "B" (no photo in common with "A")."""
 
     def __post_init__(self) -> None:
         self.validate()
@@ -141,6 +143,7 @@ class SyntheticConfig:
             raise SceneError(f"num_mapping must be at least 3, got {self.num_mapping}")
         if int(self.num_query) < 1:
             raise SceneError(f"num_query must be at least 1, got {self.num_query}")
+        texture_set(self.textures)
         if not (self.voxel > 0 and self.point_stride >= 1 and self.edge_samples >= 1 and self.workers >= 1):
             raise SceneError("voxel, point_stride, edge_samples and workers must be positive")
 
@@ -167,7 +170,7 @@ class GeneratedScene:
     colors: np.ndarray  # [P,3] uint8
 
     def meta(self) -> dict:
-        credits = {k: TEXTURES[k][2] for k in self.room.textures_used()}
+        credits = {k: texture_credit(k) for k in self.room.textures_used()}
         return {
             "name": "generated_room",
             "units": "metres",
@@ -176,7 +179,8 @@ class GeneratedScene:
             "seed": self.seed,
             "generator": {"module": "gsplatloc.synthetic",
                           **{k: (list(v) if isinstance(v, tuple) else v)
-                             for k, v in dataclasses.asdict(self.config).items() if k != "workers"},
+                             for k, v in dataclasses.asdict(self.config).items()
+                             if k != "workers" and not (k == "textures" and v == "A")},
                           "room": self.room.describe()},
         }
 
@@ -198,7 +202,7 @@ def layout(seed: int = 0, config: Optional[SyntheticConfig] = None):
     cfg = config or SyntheticConfig()
     seed = _check_seed(seed)
     for attempt in range(20):
-        room = make_room(seed * 1000 + attempt if attempt else seed, cfg.room_size)
+        room = make_room(seed * 1000 + attempt if attempt else seed, cfg.room_size, textures=cfg.textures)
         room = dataclasses.replace(room, seed=seed)
         mp = trajectory(room, cfg.num_mapping, "mapping", seed)
         qp = trajectory(room, cfg.num_query, "query", seed)

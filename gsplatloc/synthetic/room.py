@@ -11,8 +11,7 @@ import numpy as np
 from ..errors import SceneError
 from ..data.scene import Camera
 
-from .textures import (BOX_TEXTURES, CEILING_TEXTURE, FLOOR_TEXTURE, MIP_LEVELS, TEXTURES,
-                       WALL_TEXTURES, _atlas, _Atlas, _sample)
+from .textures import MIP_LEVELS, TextureSet, _atlas, _Atlas, _sample, texture_set
 
 # --------------------------------------------------------------------------- geometry
 
@@ -125,25 +124,28 @@ def _shade(n: np.ndarray) -> float:
     return float(0.62 + 0.38 * max(0.0, float(np.dot(n, _LIGHT))))
 
 
-def make_room(seed: int = 0, size: Sequence[float] = (5.0, 4.0, 2.6), furniture: bool = True) -> Room:
+def make_room(seed: int = 0, size: Sequence[float] = (5.0, 4.0, 2.6), furniture: bool = True,
+              textures: str = "A") -> Room:
     """The room for ``seed``: jittered furniture, texture placement and assignment.
 
-    ``furniture=False`` leaves the room empty (floor, walls and ceiling only)."""
+    ``furniture=False`` leaves the room empty (floor, walls and ceiling only);
+    ``textures`` names the photo set (:data:`~gsplatloc.synthetic.textures.TEXTURE_SETS`)."""
+    tset = texture_set(textures)
     size = tuple(float(v) for v in size)
     if len(size) != 3 or not all(np.isfinite(size)) or min(size) <= 0:
         raise SceneError(f"room size must be three positive lengths in metres, got {size}")
     if size[0] < 3.0 or size[1] < 2.5 or size[2] < 2.0:
         raise SceneError(f"room {size} too small: need at least 3.0 x 2.5 x 2.0 m for the camera loop")
     rng = np.random.default_rng([int(seed), 1])
-    keys = tuple(TEXTURES)
+    keys = tset.keys
     atlas = _atlas(keys)
-    walls = [str(k) for k in rng.permutation(WALL_TEXTURES)]
-    box_tex = [str(k) for k in rng.permutation(BOX_TEXTURES)]
+    walls = [str(k) for k in rng.permutation(tset.walls)]
+    box_tex = [str(k) for k in rng.permutation(tset.boxes)]
     boxes = _place_boxes(rng, size, box_tex)  # always drawn, so the textures below do not depend on furniture
     if not furniture:
         boxes = []
     faces = _Faces(keys)
-    faces.add_room(size, walls)
+    faces.add_room(size, walls, tset)
     for bi, b in enumerate(boxes):
         faces.add_box(bi, b)
     uv, texel, mult = _texture_maps(faces, atlas, rng)
@@ -208,12 +210,12 @@ class _Faces:
         self.extents.append(ext)
         self.texs.append(self.keys.index(key))
 
-    def add_room(self, size: tuple, walls: list[str]) -> None:
-        """Faces 0..5: floor, ceiling and the four walls (textures ``walls[0..3]``)."""
+    def add_room(self, size: tuple, walls: list[str], tset: TextureSet) -> None:
+        """Faces 0..5: floor, ceiling (the set's) and the four walls (textures ``walls[0..3]``)."""
         sx, sy, sz = size
-        self.add("floor", _UP, np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), (sx, sy), FLOOR_TEXTURE)
+        self.add("floor", _UP, np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), (sx, sy), tset.floor)
         self.add("ceiling", -_UP, np.array([0, 0, sz]), np.array([1.0, 0, 0]), np.array([0, -1.0, 0]), (sx, sy),
-                 CEILING_TEXTURE)
+                 tset.ceiling)
         for name, n, o, length, key in (
             ("wall_x0", np.array([1.0, 0, 0]), np.array([0, 0, sz]), sy, walls[0]),
             ("wall_x1", np.array([-1.0, 0, 0]), np.array([sx, 0, sz]), sy, walls[1]),

@@ -38,6 +38,57 @@ BOX_TEXTURES = ("brick", "grass", "coins", "ihc", "retina", "text", "hubble")
 FLOOR_TEXTURE = "gravel"
 CEILING_TEXTURE = "camera"
 
+# The second set: other photos of the wheel (none of TEXTURES), each tinted and turned in
+# several ways, so that a room of set "B" shares no surface with a room of set "A".
+TEXTURES_B: dict[str, tuple[str, Optional[tuple[float, float, float]], str]] = {
+    "cell": ("cell.png", (0.80, 0.92, 0.70), "cell, CC0"),
+    "cell_rose": ("cell.png", (1.0, 0.72, 0.78), "cell, CC0"),
+    "cell_sand": ("cell.png", (0.95, 0.86, 0.62), "cell, CC0"),
+    "clock": ("clock_motion.png", (0.96, 0.86, 0.70), "Stefan van der Walt, public domain"),
+    "clock_blue": ("clock_motion.png", (0.70, 0.80, 1.0), "Stefan van der Walt, public domain"),
+    "clock_green": ("clock_motion.png", (0.66, 0.92, 0.74), "Stefan van der Walt, public domain"),
+    "microaneurysms": ("microaneurysms.png", (1.0, 0.80, 0.56), "Andreas Maier, CC0"),
+    "microaneurysms_cyan": ("microaneurysms.png", (0.62, 0.92, 0.96), "Andreas Maier, CC0"),
+    "microaneurysms_grey": ("microaneurysms.png", (0.92, 0.92, 0.92), "Andreas Maier, CC0"),
+}
+#: copies per side of a set-B texture's mosaic
+MOSAIC_TILES = 3
+#: how a TEXTURES_B photo is turned (np.rot90 quarter turns, then a left-right mirror)
+_TURNS = {"cell_rose": (1, False), "cell_sand": (2, True), "clock_blue": (1, True), "clock_green": (3, False),
+          "microaneurysms_cyan": (1, False), "microaneurysms_grey": (2, True)}
+
+
+@dataclass(frozen=True)
+class TextureSet:
+    """The photos of one texture set: ``keys`` in atlas order, the walls' (four), the
+    boxes', the floor's and the ceiling's."""
+
+    keys: tuple
+    walls: tuple
+    boxes: tuple
+    floor: str
+    ceiling: str
+
+
+#: the generator's texture sets; "A" is the default room's, "B" shares no photo with it
+TEXTURE_SETS = {
+    "A": TextureSet(tuple(TEXTURES), WALL_TEXTURES, BOX_TEXTURES, FLOOR_TEXTURE, CEILING_TEXTURE),
+    "B": TextureSet(tuple(TEXTURES_B), ("cell", "clock", "microaneurysms", "cell_rose"),
+                    ("clock_blue", "microaneurysms_cyan", "cell_sand"), "clock_green", "microaneurysms_grey"),
+}
+
+
+def texture_set(name: str) -> TextureSet:
+    """The :data:`TEXTURE_SETS` entry ``name`` (a clear error for an unknown one)."""
+    if name not in TEXTURE_SETS:
+        raise SceneError(f"unknown texture set {name!r} (expected one of {', '.join(TEXTURE_SETS)})")
+    return TEXTURE_SETS[name]
+
+
+def texture_credit(key: str) -> str:
+    """The credit line of texture ``key`` of any set."""
+    return {**TEXTURES, **TEXTURES_B}[key][2]
+
 MIP_LEVELS = 6  # texture sides are multiples of 2**(MIP_LEVELS-1): exact 2x2 box halving
 _MAX_SIDE = 640
 _LEVEL_SCALE = (0.5 ** np.arange(MIP_LEVELS)).astype(np.float32)
@@ -53,12 +104,15 @@ def skimage_data_dir() -> Path:
 
 def _prepare_texture(key: str) -> np.ndarray:
     """RGB uint8 texture, sides multiples of 2**(MIP_LEVELS-1), at most _MAX_SIDE."""
-    fname, tint, _ = TEXTURES[key]
+    fname, tint, _ = TEXTURES[key] if key in TEXTURES else TEXTURES_B[key]
     path = skimage_data_dir() / fname
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise SceneError(f"{path}: scikit-image sample image missing from the installed wheel")
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if key in TEXTURES_B:
+        k, mirror = _TURNS.get(key, (0, False))
+        img = _mosaic(np.ascontiguousarray(np.rot90(img, k)[:, ::-1] if mirror else np.rot90(img, k)))
     if key == "retina":  # the fundus is a disc on black: keep the inscribed square
         h, w = img.shape[:2]
         s = int(min(h, w) / math.sqrt(2) * 0.95)
@@ -73,6 +127,25 @@ def _prepare_texture(key: str) -> np.ndarray:
         grey = img.astype(np.float32).mean(axis=2, keepdims=True)
         img = np.clip(grey * np.array(tint, np.float32), 0, 255).round().astype(np.uint8)
     return img
+
+
+def _mosaic(img: np.ndarray, n: int = MOSAIC_TILES) -> np.ndarray:
+    """A set-B texture from a (smooth, grey) photo [h,w,3]: its square centre with local
+    contrast brought out (CLAHE), as an n x n mosaic of differently turned copies, so that
+    a face carries detail at the scale the keypoints need."""
+    h, w = img.shape[:2]
+    s = min(h, w)
+    sq = img[(h - s) // 2:(h - s) // 2 + s, (w - s) // 2:(w - s) // 2 + s, 0]
+    sq = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(4, 4)).apply(np.ascontiguousarray(sq))
+    rows = []
+    for i in range(n):
+        row = []
+        for j in range(n):
+            tile = np.rot90(sq, (3 * i + 5 * j) % 4)
+            row.append(tile[:, ::-1] if (i + j) % 3 == 0 else tile)
+        rows.append(np.concatenate(row, axis=1))
+    grid = np.concatenate(rows, axis=0)
+    return np.repeat(np.ascontiguousarray(grid)[:, :, None], 3, axis=2)
 
 
 @dataclass(frozen=True, eq=False)

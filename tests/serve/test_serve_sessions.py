@@ -54,34 +54,28 @@ def test_session_tracks_a_moving_camera_and_relocalizes_after_a_jump(client, wal
         step = pose_error(*poses[k - 1], *poses[k - 2])
         ahead = pose_error(*priors[k - 1], *poses[k - 1])
         assert step[0] > 0.005 and abs(ahead[0] - step[0]) < 1e-4 and abs(ahead[1] - step[1]) < 1e-2, (k, step, ahead)
-    # over six builds of the map (benchmarks/trained_map_margins.py, seeds 0-5): the median
-    # frame 0.5-1.6 cm / 0.07-0.26 deg, the worst frame 0.7-3.1 cm on five builds and 6.9 cm
-    # / 1.45 deg on one (the first tracked frame, from a relocalization 2.6 cm off; the
-    # next ones back under 1.7 cm); with sparse_depth_weight 0.5 the median frame 0.5-1.2 cm /
-    # 0.06-0.20 deg, the worst 0.8-2.0 cm / 0.12-0.37 deg, the jump 0.5-1.8 cm; with the
-    # blocked feature dots of the compiled backward the median 0.4-1.1 cm / 0.03-0.18 deg,
-    # the worst 0.8-1.7 cm / 0.11-0.30 deg, the jump 0.8-2.4 cm; with its 2 x 2 tile blocks
-    # the median 0.5-1.0 cm / 0.05-0.15 deg, the worst 1.0-1.7 cm / 0.17-0.30 deg, the jump
-    # 0.8-2.0 cm; with the projection's vectorised backward the median 0.6-1.0 cm /
-    # 0.09-0.16 deg, the worst 1.2-1.6 cm / 0.24-0.28 deg; with the backward's sums merged
-    # in block order (seeds 0-7) the median 0.6-1.0 cm / 0.10-0.16 deg, the worst 1.2-1.9 cm
-    # / 0.22-0.33 deg, the jump 0.8-1.9 cm
+    # 14 builds (seeds 0-1 x scalar/avx2/avx512, seed 2 x avx512; 1-2 threads;
+    # benchmarks/trained_map_margins.py "session_walk"): the median frame
+    # 0.46-1.07 cm / 0.07-0.19 deg, the worst 1.10-1.58 cm / 0.19-0.29 deg; limits 2 cm /
+    # 0.4 deg and 8 cm / 2 deg
     assert np.median([e[0] for e in errs]) < 0.02 and np.median([e[1] for e in errs]) < 0.4, errs
     assert all(dt < 0.08 and dr < 2.0 for dt, dr in errs), errs
     first = _post(client, frames[0][0], K, session="walk-1-check")
     assert first["session"]["new"] and first["session"]["relocalize_reason"] == "new session"
-    # the camera jumps across the room: the predicted pose fails verification, Coarse relocalizes
+    # the camera jumps across the room: the predicted pose's confidence is low, Coarse relocalizes
     img, R, t = jump.load_image(), jump.R, jump.t
     body = _post(client, img, K, session="walk-1")
     s = body["session"]
     assert s["mode"] == "relocalized" and "tracking failed" in s["relocalize_reason"], s
-    assert s["track_ncc"] is None or s["track_ncc"] < s["track_threshold"]
+    assert s["track_confidence"] < s["track_threshold"]
     assert body["localized"], body
     dt, dr = response_errors(body, R, t)
-    assert dt < 0.03 and dr < 0.6, (dt, dr)  # rotation: 0.6 deg per 3 cm, as Base in test_serve_api.py
+    # 0.55-1.34 cm / 0.08-0.26 deg (the 14 builds; limits 3 cm / 0.6 deg)
+    # except seed 1 / scalar / 1 thread(s), which relocalizes 105 cm off (an open defect)
+    assert dt < 0.03 and dr < 0.6, (dt, dr)
     assert s["frame"] == 7 and s["tracked_frames"] == 5 and s["relocalized_frames"] == 2
-    # the history restarted at the jump: the next frame near it is tracked again (1.6-2.7 cm
-    # over the six builds)
+    # the history restarted at the jump: the next frame near it is tracked again
+    # (0.74-2.26 cm / 0.11-0.42 deg, the 14 builds; limits 4 cm / 0.8 deg)
     body = _post(client, img, K, session="walk-1")
     assert body["session"]["mode"] == "tracked", body["session"]
     dt, dr = response_errors(body, R, t)
