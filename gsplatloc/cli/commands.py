@@ -203,13 +203,9 @@ def cmd_view(args: argparse.Namespace) -> int:
                     thumbnails=args.thumbnails, device=resolve_device(args.device))
     print(f"viewer: {viewer.url} ({len(viewer.splats)} of {viewer.splats.num_total} Gaussians); Ctrl-C to stop",
           flush=True)
-    import signal
+    from ..util.signals import stop_on_signals
 
-    def _stop(*_):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, _stop)  # kill / a service manager: close the server as Ctrl-C does
-    signal.signal(signal.SIGINT, _stop)  # also when started in the background with SIGINT ignored
+    stop_on_signals()  # kill / a service manager closes the server as Ctrl-C does
     try:
         while True:
             time.sleep(1.0)

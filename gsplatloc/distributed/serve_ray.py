@@ -53,18 +53,14 @@ def shutdown() -> None:
 def run_on_ray(map_path: Path, config: ServeConfig, address: str, replicas: Optional[int] = None,
                autoscale: Optional[tuple[int, int]] = None, threads: Optional[int] = None) -> None:
     """Deploy and serve until Ctrl-C / SIGTERM (``gsplatloc serve --ray``)."""
-    import signal
-
-    def _stop(*_):
-        raise KeyboardInterrupt
+    from ..util.signals import stop_on_signals
 
     with connect(address, (replicas or (autoscale[1] if autoscale else 1)) * (threads or 1)):
         try:
             url = deploy(map_path, config, replicas, autoscale, threads)
             scale = f"autoscale {autoscale[0]}:{autoscale[1]}" if autoscale else f"{replicas or 1} replicas"
             print(f"serving {Path(map_path).name} on Ray Serve at {url} ({scale}); API docs at /docs", flush=True)
-            signal.signal(signal.SIGTERM, _stop)  # kill / a service manager: stop as Ctrl-C does
-            signal.signal(signal.SIGINT, _stop)  # also when started in the background with SIGINT ignored
+            stop_on_signals()  # kill / a service manager stops it as Ctrl-C does
             while True:
                 time.sleep(1.0)
         except KeyboardInterrupt:
